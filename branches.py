@@ -1,0 +1,193 @@
+"""The N part branches of DAE-Net and the whole network (paper Section 3.1).
+
+For each part i, with the encoder's outputs A_i, Z_i, P_i (see `encoder.py`):
+
+    "the query point p in world coordinates is first projected to homogeneous coordinates
+     p' ... and then transformed into the local frame of the part via an affine
+     transformation: p_i^local = A_i p'."
+    "D_i predicts the offsets of the deformation: dp_i^local = D_i(p_i^local, Z_i),
+     therefore the deformed coordinates are p_hat_i = p_i^local + dp_i^local."
+    "The final occupancy for point p on part i is O_i(p) = P_i * G_i(p_hat_i)."
+    "O_sum(p) = sum_i O_i(p)" and "O_max(p) = max_i O_i(p)".
+
+G_i is the part *template* (an implicit occupancy MLP shared by all shapes), D_i the part's
+*deformer*. All N branches run together: each layer is one batched matmul over a weight
+tensor of shape (N, in, out), so there is no Python loop over branches in the forward pass.
+`revive(i)` (Section 3.3) re-initialises exactly branch i; `trainer.py` calls it.
+
+Fed by: `encoder.py` (A_i, Z_i, P_i) and the query points p. Feeds: `losses.py`
+(O_sum, O_max, offsets, P_i) and `evaluate.py` (O_i for labels).
+
+Shape legend: B shapes, N branches, P points per shape, M = B * P, H hidden width, Z = 4.
+Inside this file tensors are kept branch-major, (N, B, P, ...), which is the layout a
+batched matmul wants; what leaves it is (B, N, P, ...) as the losses expect (a view).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from encoder import Z_DIM, Encoder, EncoderOutput
+
+DEFORMER_SLOPE = 0.02  # NOTE(official code): D_i uses leaky ReLU with slope 0.02
+TEMPLATE_SLOPE = 0.0  # NOTE(official code): G_i uses plain ReLU
+# D_i's last layer is drawn 100x smaller than nn.Linear would, so |dp| starts around 1e-3.
+DEFORMER_LAST_SCALE = 0.01
+# NOTE(official code): the release starts G_i's last layer at the constant -sqrt(3.14*4/64)
+# (hidden width 64) with hidden layers from N(0, 2/64): with ReLU this makes the logit about
+# -9|p|, i.e. every template starts as the same soft blob at the origin. Rescaling the
+# constant by 64/H keeps that blob the same at any hidden width H.
+RELEASE_HIDDEN = 64
+TEMPLATE_LAST_INIT = -math.sqrt(3.14 * 4 / RELEASE_HIDDEN)
+
+
+@dataclass
+class BranchOutput:
+    """Everything the losses and the evaluation need from one forward pass."""
+
+    part_occupancy: torch.Tensor  # O_i = P_i * G_i(p_hat_i), (B, N, P)
+    template_occupancy: torch.Tensor  # G_i(p_hat_i), (B, N, P)
+    o_sum: torch.Tensor  # O_sum = sum_i O_i, (B, P)
+    o_max: torch.Tensor  # O_max = max_i O_i, (B, P)
+    offsets: torch.Tensor  # dp_i^local = D_i(p_i^local, Z_i), (B, N, P, 3); zeros without D
+    p_local: torch.Tensor  # p_i^local = A_i p', (B, N, P, 3)
+    existence: torch.Tensor  # P_i, (B, N)
+
+
+class BranchMLP(nn.Module):
+    """N independent MLPs evaluated together, one batched matmul (torch.baddbmm) per layer.
+
+    Layer k of branch i computes h <- act(h W_k[i] + b_k[i]); W_k has shape (N, in, out).
+    """
+
+    def __init__(self, n_branches: int, sizes: list[int], slope: float):
+        super().__init__()
+        self.sizes, self.slope = sizes, slope
+        self.weights = nn.ParameterList(
+            [nn.Parameter(torch.empty(n_branches, a, b)) for a, b in zip(sizes[:-1], sizes[1:])])
+        self.biases = nn.ParameterList(
+            [nn.Parameter(torch.zeros(n_branches, b)) for b in sizes[1:]])
+
+    def forward(self, x: torch.Tensor, shape_bias: torch.Tensor | None = None) -> torch.Tensor:
+        """x (N, M, in) -> (N, M, out); shape_bias (N, B, H) is added after the first layer to
+        every point of its shape (M = B * P), which is how a per-shape code conditions D_i."""
+        last = len(self.weights) - 1
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(b.unsqueeze(1), x, w)  # (N, M, out_k)
+            if k == 0 and shape_bias is not None:
+                N, M, H = x.shape
+                B = shape_bias.shape[1]
+                x = (x.view(N, B, M // B, H) + shape_bias.unsqueeze(2)).view(N, M, H)
+            if k < last:
+                x = F.leaky_relu(x, self.slope) if self.slope else F.relu(x)
+        return x
+
+
+class Branches(nn.Module):
+    """The N branches: deformers D_i: (p_local, Z_i) -> dp and templates G_i: p_hat -> [0, 1]."""
+
+    def __init__(self, n_branches: int, hidden: int = 32, z_dim: int = Z_DIM):
+        super().__init__()
+        if n_branches < 1 or hidden < 1:
+            raise ValueError(f"need n_branches >= 1 and hidden >= 1, got {n_branches}, {hidden}")
+        self.n_branches, self.hidden, self.z_dim = n_branches, hidden, z_dim
+        # D_i: (3 + Z) -> H -> H -> 3. The Z part of the first layer is kept as its own
+        # weight, applied once per shape instead of once per point.
+        self.deformer = BranchMLP(n_branches, [3, hidden, hidden, 3], DEFORMER_SLOPE)
+        self.deformer_latent = nn.Parameter(torch.empty(n_branches, z_dim, hidden))  # (N, Z, H)
+        # G_i: 3 -> H -> H -> 1, then a sigmoid.
+        self.template = BranchMLP(n_branches, [3, hidden, hidden, 1], TEMPLATE_SLOPE)
+        for i in range(n_branches):
+            self.reset_branch(i)
+
+    @torch.no_grad()
+    def reset_branch(self, i: int) -> None:
+        """Re-initialise D_i and G_i (and nothing else): the branch half of revive(i)."""
+        H = self.hidden
+        # D_i: nn.Linear's uniform draw, the last layer shrunk by DEFORMER_LAST_SCALE so that a
+        # revived part starts almost undeformed while every layer of D_i still gets gradient.
+        fan_ins = [3 + self.z_dim, H, H]
+        for k, (w, b) in enumerate(zip(self.deformer.weights, self.deformer.biases)):
+            bound = 1.0 / math.sqrt(fan_ins[k]) * (DEFORMER_LAST_SCALE if k == 2 else 1.0)
+            w[i].uniform_(-bound, bound)
+            b[i].zero_()
+        bound = 1.0 / math.sqrt(fan_ins[0])
+        self.deformer_latent[i].uniform_(-bound, bound)
+        # G_i: see TEMPLATE_LAST_INIT.
+        for k, (w, b) in enumerate(zip(self.template.weights, self.template.biases)):
+            if k < 2:
+                w[i].normal_(0.0, math.sqrt(2.0 / w.shape[1]))
+            else:
+                w[i].fill_(TEMPLATE_LAST_INIT * RELEASE_HIDDEN / H)
+            b[i].zero_()
+
+    def deform(self, p_local: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
+        """dp_i^local = D_i(p_i^local, Z_i): p_local (N, B, P, 3), latent (B, N, Z) -> (N, B, P, 3)."""
+        N, B, P, _ = p_local.shape
+        shape_bias = torch.einsum("bnz,nzh->nbh", latent, self.deformer_latent)  # (N, B, H)
+        return self.deformer(p_local.reshape(N, B * P, 3), shape_bias).view(N, B, P, 3)
+
+    def templates(self, p_hat: torch.Tensor) -> torch.Tensor:
+        """G_i(p_hat_i): p_hat (N, M, 3) in each template's canonical frame -> (N, M) in [0, 1]."""
+        return torch.sigmoid(self.template(p_hat)).squeeze(-1)
+
+    def forward(self, points: torch.Tensor, code: EncoderOutput, deform: bool = True) -> BranchOutput:
+        B, P, _ = points.shape
+        N = self.n_branches
+        A = code.affine  # (B, N, 3, 4)
+        # p_i^local = A_i p' with p' = [p; 1]  -> branch-major (N, B, P, 3)
+        p_local = torch.einsum("bnij,bpj->nbpi", A[..., :3], points) + A[..., 3].transpose(0, 1).unsqueeze(2)
+        if deform:
+            offsets = self.deform(p_local, code.latent)  # dp_i^local, (N, B, P, 3)
+            p_hat = p_local + offsets  # p_hat_i = p_i^local + dp_i^local
+        else:  # the affine-only model (the ablation's T): no D_i, dp = 0
+            offsets = torch.zeros_like(p_local)
+            p_hat = p_local
+        G = self.templates(p_hat.reshape(N, B * P, 3)).view(N, B, P)  # G_i(p_hat_i)
+        # O_i(p) = P_i * G_i(p_hat_i)
+        O = code.existence.transpose(0, 1).unsqueeze(2) * G  # (N, B, P)
+        return BranchOutput(
+            part_occupancy=O.transpose(0, 1),  # (B, N, P)
+            template_occupancy=G.transpose(0, 1),  # (B, N, P)
+            o_sum=O.sum(dim=0),  # O_sum(p) = sum_i O_i(p), (B, P)
+            o_max=O.max(dim=0).values,  # O_max(p) = max_i O_i(p), (B, P)
+            offsets=offsets.transpose(0, 1),  # (B, N, P, 3)
+            p_local=p_local.transpose(0, 1),  # (B, N, P, 3)
+            existence=code.existence,
+        )
+
+
+class DAENet(nn.Module):
+    """The whole deforming auto-encoder: E, then the N branches (Figure 2 of the paper)."""
+
+    def __init__(self, n_branches: int = 8, resolution: int = 16, encoder_width: int = 8,
+                 hidden: int = 32, deform: bool = True):
+        super().__init__()
+        self.n_branches, self.resolution, self.use_deform = n_branches, resolution, deform
+        self.encoder = Encoder(n_branches, resolution, encoder_width)
+        self.branches = Branches(n_branches, hidden)
+
+    def forward(self, voxels: torch.Tensor, points: torch.Tensor) -> BranchOutput:
+        """voxels V (B, R, R, R), query points p (B, P, 3) in [-0.5, 0.5]^3."""
+        if points.dim() != 3 or points.shape[-1] != 3 or points.shape[0] != voxels.shape[0]:
+            raise ValueError(f"points must be (B, P, 3) with B = {voxels.shape[0]}, "
+                             f"got {tuple(points.shape)}")
+        return self.branches(points, self.encoder(voxels), deform=self.use_deform)
+
+    def revive(self, i: int) -> None:
+        """revive(i), Section 3.3: "re-initialize the weights of D_i, G_i, and the portion of the
+        last layer of E that affects A_i, Z_i, and P_i"."""
+        if not 0 <= i < self.n_branches:
+            raise IndexError(f"branch {i} does not exist (N = {self.n_branches})")
+        self.branches.reset_branch(i)
+        self.encoder.reset_branch_rows(i)
+
+    @torch.no_grad()
+    def query_templates(self, points: torch.Tensor) -> torch.Tensor:
+        """G_i(p) for every template in its own canonical frame: points (M, 3) -> (N, M)."""
+        N = self.n_branches
+        return self.branches.templates(points.unsqueeze(0).expand(N, -1, -1).contiguous())

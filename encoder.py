@@ -1,0 +1,116 @@
+"""The shape encoder E of DAE-Net (paper Section 3.1, "Network architecture").
+
+    "The shape encoder E is a 3D CNN that takes an occupancy voxel grid V in {0,1}^{64x64x64}
+     as input and produces per-part affine transformation matrices A_i in R^{3x4}, latent
+     codes Z_i in R^4, and part existence scores P_i in [0,1], for part i."
+
+Fed by: `toy_data.py` / `paper_data.py` (voxels V, shape (B, R, R, R)).
+Feeds:  `branches.py`, which turns (A_i, Z_i, P_i) into occupancies O_i, O_sum, O_max.
+
+Shape legend (used in every file): B shapes in a batch, N branches (parts), P query points,
+R voxel resolution, C channels, F encoder feature width, Z latent size (4).
+
+The layout follows the authors' release (see ../shared/OFFICIAL_NOTES.md): stride-2 3D
+convolutions with kernel 4, instance norm and leaky ReLU until the grid is 4^3, one 4^3
+convolution to a feature vector, then two linear heads. The release fixes R = 64 (four
+stride-2 layers); here the number of stride-2 layers is log2(R) - 2, so R in {16, 32, 64}
+all end at 4^3 and a CPU run can feed a coarse grid.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+SUPPORTED_RESOLUTIONS = (16, 32, 64)
+Z_DIM = 4  # size of the latent code Z_i (paper: Z_i in R^4)
+AFFINE_ENTRIES = 12  # A_i is 3 x 4
+LEAKY_SLOPE = 0.02  # NOTE(official code): leaky ReLU slope of the release's encoder
+# NOTE(official code): P_i = sigmoid(logit - 8). The shift makes every part start almost
+# absent (P_i ~ 3e-4), so a part has to earn its existence through the reconstruction loss.
+EXISTENCE_LOGIT_SHIFT = -8.0
+# The encoder's last grid before the 4^3 -> 1 convolution.
+FINAL_GRID = 4
+
+
+@dataclass
+class EncoderOutput:
+    """What E predicts for each shape and branch."""
+
+    affine: torch.Tensor  # A_i, (B, N, 3, 4)
+    latent: torch.Tensor  # Z_i, (B, N, Z)
+    existence: torch.Tensor  # P_i, (B, N), in [0, 1]
+
+
+def check_resolution(resolution: int) -> None:
+    if resolution not in SUPPORTED_RESOLUTIONS:
+        raise ValueError(
+            f"voxel resolution must be one of {SUPPORTED_RESOLUTIONS}, got {resolution}")
+
+
+class Encoder(nn.Module):
+    """E: V (B, R, R, R) -> A_i (B, N, 3, 4), Z_i (B, N, 4), P_i (B, N)."""
+
+    def __init__(self, n_branches: int, resolution: int = 64, width: int = 16):
+        super().__init__()
+        check_resolution(resolution)
+        if n_branches < 1 or width < 1:
+            raise ValueError(f"need n_branches >= 1 and width >= 1, got {n_branches}, {width}")
+        self.n_branches, self.resolution = n_branches, resolution
+        n_down = int(math.log2(resolution // FINAL_GRID))  # 2, 3 or 4 stride-2 layers
+        layers, c_in = [], 1
+        for k in range(n_down):
+            c_out = width * 2 ** k  # ef, 2ef, 4ef, 8ef as in the release
+            layers += [nn.Conv3d(c_in, c_out, kernel_size=4, stride=2, padding=1, bias=False),
+                       nn.InstanceNorm3d(c_out, affine=True),
+                       nn.LeakyReLU(LEAKY_SLOPE)]
+            c_in = c_out
+        feature_width = width * 16  # the release's 16 ef features
+        layers += [nn.Conv3d(c_in, feature_width, kernel_size=FINAL_GRID, stride=1, bias=True),
+                   nn.LeakyReLU(LEAKY_SLOPE)]
+        self.conv = nn.Sequential(*layers)
+        # Two heads, one row block per branch, so revive(i) can reset exactly branch i's rows.
+        self.existence_head = nn.Linear(feature_width, n_branches)
+        self.pose_head = nn.Linear(feature_width, n_branches * (Z_DIM + AFFINE_ENTRIES))
+        for i in range(n_branches):  # start every branch exactly as revive(i) leaves it
+            self.reset_branch_rows(i)
+
+    def forward(self, voxels: torch.Tensor) -> EncoderOutput:
+        B, R = voxels.shape[0], self.resolution
+        if voxels.shape[1:] != (R, R, R):
+            raise ValueError(f"encoder expects voxels of shape (B, {R}, {R}, {R}), "
+                             f"got {tuple(voxels.shape)}")
+        feature = self.conv(voxels.unsqueeze(1)).flatten(1)  # (B, 1, R, R, R) -> (B, F)
+        # P_i in [0, 1] (see EXISTENCE_LOGIT_SHIFT).
+        existence = torch.sigmoid(self.existence_head(feature) + EXISTENCE_LOGIT_SHIFT)  # (B, N)
+        pose = torch.sigmoid(self.pose_head(feature)).view(B, self.n_branches, -1)  # (B, N, 16)
+        latent = pose[..., :Z_DIM]  # Z_i = sigmoid(.), (B, N, Z)   NOTE(official code)
+        # NOTE(official code): A_i = [I | 0] + (sigmoid(.) - 0.5): the affine is learned as a
+        # bounded offset from the identity, so p_local = A_i p' starts near p and every
+        # entry of A_i - [I | 0] stays in [-0.5, 0.5].
+        offset = (pose[..., Z_DIM:] - 0.5).view(B, self.n_branches, 3, 4)  # (B, N, 3, 4)
+        affine = offset + identity_affine(voxels.device, voxels.dtype)
+        return EncoderOutput(affine=affine, latent=latent, existence=existence)
+
+    @torch.no_grad()
+    def reset_branch_rows(self, i: int) -> None:
+        """The part of revive(i) that lives in E: re-draw the last layer's rows for P_i, Z_i, A_i.
+
+        Paper Section 3.3: revive(i) re-initialises "the portion of the last layer of E that
+        affects A_i, Z_i, and P_i". Weights are drawn as nn.Linear draws them, biases are zero,
+        so the revived branch starts near A_i = [I | 0] (see forward) and near-absent.
+        NOTE(official code): the release zeroes only some bias entries and draws the rest
+        from N(0, 0.1); we zero all of them so every revived part starts at the identity.
+        """
+        for head, width in ((self.existence_head, 1), (self.pose_head, Z_DIM + AFFINE_ENTRIES)):
+            rows = slice(i * width, (i + 1) * width)
+            bound = 1.0 / math.sqrt(head.in_features)  # nn.Linear's default uniform bound
+            head.weight[rows].uniform_(-bound, bound)
+            head.bias[rows].zero_()
+
+
+def identity_affine(device=None, dtype=None) -> torch.Tensor:
+    """[I | 0], the 3 x 4 affine that leaves a point where it is."""
+    return torch.eye(3, 4, device=device, dtype=dtype)

@@ -1,0 +1,101 @@
+"""The loss functions of DAE-Net, Eq. 2-6 (paper Section 3.2, "Loss functions").
+
+Fed by: `branches.py` (O_sum, O_max, offsets dp_i^local, existence P_i) and the data's
+occupancies V[p]. Consumed by: `trainer.py`.
+
+Equations are numbered as the paper's `align` blocks appear (Eq. 1 is the transforming
+auto-encoder of the related work). Called with their default arguments these functions
+compute the paper's equations exactly. The authors' released code differs in three places
+(../shared/OFFICIAL_NOTES.md); each is a named option, off by default:
+
+- `outside_clamp`: outside points are penalised only above a floor (release: 0.1);
+- `deform_weight`: offsets are weighted by the detached template occupancy G_i, so the
+  deformation of empty space is not penalised;
+- `era_warmup_weight`: a per-era ramp of the regularisers from 0.001x to 1x.
+
+Shape legend: B shapes, N branches, P points.
+"""
+from __future__ import annotations
+
+import torch
+
+ALPHA = 0.1  # weight of L_recon^max (paper: "We set alpha = 0.1")
+BETA = 100.0  # weight of L_deform (paper: "and beta = 100")
+# gamma, the weight of L_sparse, "needs to be set according to the desired granularity";
+# the paper tries 0.02, 0.01, 0.002, 0.001. It has no default here: the caller chooses.
+PAPER_GAMMAS = (0.02, 0.01, 0.002, 0.001)
+RELEASE_OUTSIDE_CLAMP = 0.1  # NOTE(official code): the release's floor for outside points
+RELEASE_WARMUP_START = 0.001  # NOTE(official code): regularisers start each era at 0.001x
+RELEASE_WARMUP_STAGES = 10  # NOTE(official code): ...and step up over the era's 10 epochs
+
+
+def _squared_error(o: torch.Tensor, target: torch.Tensor, outside_clamp: float | None) -> torch.Tensor:
+    """(O(p) - V[p])^2, or with the release's clamp: (1 - O)^2 inside, max(O, c)^2 outside."""
+    if outside_clamp is None:
+        return (o - target) ** 2
+    # NOTE(official code): an outside point predicted below `outside_clamp` gets no gradient.
+    inside = target > 0.5
+    return torch.where(inside, (1.0 - o) ** 2, o.clamp(min=outside_clamp) ** 2)
+
+
+def recon_sum_loss(o_sum: torch.Tensor, target: torch.Tensor,
+                   outside_clamp: float | None = None) -> torch.Tensor:
+    """o_sum, target: (B, P)."""
+    # Eq. (2): L_recon^sum = E_p (O_sum(p) - V[p])^2
+    return _squared_error(o_sum, target, outside_clamp).mean()
+
+
+def recon_max_loss(o_max: torch.Tensor, target: torch.Tensor,
+                   outside_clamp: float | None = None) -> torch.Tensor:
+    """o_max, target: (B, P)."""
+    # Eq. (3): L_recon^max = E_p (O_max(p) - V[p])^2
+    return _squared_error(o_max, target, outside_clamp).mean()
+
+
+def deform_loss(offsets: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+    """offsets dp_i^local: (B, N, P, 3); optional weight (B, N, P), e.g. detached G_i."""
+    if weight is not None:
+        # NOTE(official code): offsets are multiplied by the detached template occupancy,
+        # so deforming empty space costs nothing.
+        offsets = offsets * weight.detach().unsqueeze(-1)
+    # Eq. (4): L_deform = E_p E_i ||dp_i^local||_2^2   (also averaged over the B shapes)
+    return (offsets ** 2).sum(dim=-1).mean()
+
+
+def sparsity_loss(existence: torch.Tensor) -> torch.Tensor:
+    """existence P_i: (B, N) for the B shapes of the mini-batch S."""
+    fraction = existence.mean(dim=0)  # E_{V in S} P_i^V, what fraction of S has part i, (N,)
+    # Eq. (5): L_sparse = - E_i (1 - E_{V in S} P_i^V)^2
+    return -((1.0 - fraction) ** 2).mean()
+
+
+def era_warmup_weight(step_in_era: int, era_length: int) -> float:
+    """NOTE(official code): w = 0.001 ** (1 - e / 9), e = the tenth of the era we are in (0..9).
+
+    The release scales L_sparse (and L_deform) by w, so the regularisers ramp from 0.001x to
+    1x over every era and restart after each revive. Not in the paper's text.
+    """
+    stage = min(RELEASE_WARMUP_STAGES - 1, step_in_era * RELEASE_WARMUP_STAGES // max(era_length, 1))
+    return RELEASE_WARMUP_START ** (1.0 - stage / (RELEASE_WARMUP_STAGES - 1))
+
+
+def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
+               offsets: torch.Tensor, existence: torch.Tensor, *, gamma: float,
+               alpha: float = ALPHA, beta: float = BETA, outside_clamp: float | None = None,
+               deform_weight: torch.Tensor | None = None,
+               regulariser_scale: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """Eq. 6 and its terms (as floats, for logging).
+
+    `regulariser_scale` multiplies beta and gamma (1 = the paper; `era_warmup_weight` gives
+    the release's ramp).
+    """
+    terms = {
+        "recon_sum": recon_sum_loss(o_sum, target, outside_clamp),
+        "recon_max": recon_max_loss(o_max, target, outside_clamp),
+        "deform": deform_loss(offsets, deform_weight),
+        "sparse": sparsity_loss(existence),
+    }
+    # Eq. (6): L = L_recon^sum + alpha L_recon^max + beta L_deform + gamma L_sparse
+    loss = (terms["recon_sum"] + alpha * terms["recon_max"]
+            + regulariser_scale * (beta * terms["deform"] + gamma * terms["sparse"]))
+    return loss, {name: float(value.detach()) for name, value in terms.items()}

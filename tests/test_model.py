@@ -1,0 +1,159 @@
+"""encoder.py and branches.py: shapes, the branch equations, batching and revive(i)."""
+import pytest
+import torch
+from torch.nn import functional as F
+
+from branches import DEFORMER_SLOPE, Branches, DAENet
+from encoder import Encoder, EncoderOutput
+from losses import total_loss
+
+N, H = 3, 8
+
+
+def random_code(B, n=N, identity=False, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    affine = torch.eye(3, 4).expand(B, n, 3, 4).clone()
+    if not identity:
+        affine = affine + 0.3 * torch.randn(B, n, 3, 4, generator=g)
+    return EncoderOutput(affine=affine, latent=torch.rand(B, n, 4, generator=g),
+                         existence=torch.rand(B, n, generator=g))
+
+
+def perturb_(module, seed=1):
+    """Give every parameter random values, so no test passes because of the initial values."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(0.5 * torch.randn(p.shape, generator=g))
+
+
+@pytest.mark.parametrize("R", [16, 32, 64])
+def test_encoder_outputs_for_every_resolution(R):
+    enc = Encoder(n_branches=5, resolution=R, width=2)
+    out = enc((torch.rand(2, R, R, R) > 0.5).float())
+    assert out.affine.shape == (2, 5, 3, 4) and out.latent.shape == (2, 5, 4)
+    assert out.existence.shape == (2, 5)
+    assert ((out.existence >= 0) & (out.existence <= 1)).all()
+    # A_i = [I | 0] + an offset in [-0.5, 0.5]
+    assert (out.affine - torch.eye(3, 4)).abs().max() <= 0.5
+
+
+def test_encoder_rejects_bad_resolution_and_shape():
+    with pytest.raises(ValueError, match="one of"):
+        Encoder(4, resolution=20)
+    with pytest.raises(ValueError, match="expects voxels"):
+        Encoder(4, resolution=16)(torch.zeros(1, 32, 32, 32))
+
+
+def test_identity_affine_and_zero_offsets_give_the_template():
+    br = Branches(N, H)
+    perturb_(br)
+    points = torch.rand(2, 7, 3) - 0.5
+    code = random_code(2, identity=True)
+    code.existence = torch.ones(2, N)
+    out = br(points, code, deform=False)  # affine-only model: dp = 0
+    assert out.offsets.abs().max() == 0
+    # G_i queried directly at the same points, in the same (N, B*P, 3) layout
+    direct = br.templates(points.reshape(1, 14, 3).expand(N, -1, -1).contiguous())
+    direct = direct.view(N, 2, 7).transpose(0, 1)  # (B, N, P)
+    assert torch.equal(out.part_occupancy, direct)  # O_i(p) = 1 * G_i(p), exactly
+    # with D_i whose last layer is zero, the deformed path gives the same
+    with torch.no_grad():
+        br.deformer.weights[-1].zero_()
+        br.deformer.biases[-1].zero_()
+    assert torch.equal(br(points, code, deform=True).part_occupancy, direct)
+
+
+def reference_branch_loop(br, points, code):
+    """A plain per-branch loop on the same weights: the paper's equations, one part at a time."""
+    B, P, _ = points.shape
+    o = torch.zeros(B, br.n_branches, P)
+    for b in range(B):
+        for i in range(br.n_branches):
+            A = code.affine[b, i]
+            p_local = points[b] @ A[:, :3].T + A[:, 3]  # A_i p'
+            h = p_local @ br.deformer.weights[0][i] + code.latent[b, i] @ br.deformer_latent[i] \
+                + br.deformer.biases[0][i]
+            h = F.leaky_relu(h, DEFORMER_SLOPE)
+            h = F.leaky_relu(h @ br.deformer.weights[1][i] + br.deformer.biases[1][i], DEFORMER_SLOPE)
+            p_hat = p_local + h @ br.deformer.weights[2][i] + br.deformer.biases[2][i]
+            g = F.relu(p_hat @ br.template.weights[0][i] + br.template.biases[0][i])
+            g = F.relu(g @ br.template.weights[1][i] + br.template.biases[1][i])
+            g = torch.sigmoid(g @ br.template.weights[2][i] + br.template.biases[2][i]).squeeze(-1)
+            o[b, i] = code.existence[b, i] * g
+    return o
+
+
+def test_batched_branches_equal_a_per_branch_loop():
+    br = Branches(N, H)
+    perturb_(br)
+    points, code = torch.rand(2, 11, 3) - 0.5, random_code(2)
+    out = br(points, code)
+    assert torch.allclose(out.part_occupancy, reference_branch_loop(br, points, code), atol=1e-6)
+
+
+def test_o_sum_and_o_max_and_absent_parts():
+    br = Branches(N, H)
+    perturb_(br)
+    points, code = torch.rand(2, 9, 3) - 0.5, random_code(2)
+    out = br(points, code)
+    O = code.existence.unsqueeze(-1) * out.template_occupancy  # P_i * G_i
+    assert torch.allclose(out.part_occupancy, O)
+    assert torch.allclose(out.o_sum, O.sum(1)) and torch.allclose(out.o_max, O.max(1).values)
+    # a branch with P_i = 0 contributes nothing, whatever its template says
+    code.existence[:, 1] = 0.0
+    before = br(points, code)
+    with torch.no_grad():
+        for w in br.template.weights:
+            w[1].normal_()
+    after = br(points, code)
+    assert torch.equal(before.o_sum, after.o_sum) and torch.equal(before.o_max, after.o_max)
+    assert (after.part_occupancy[:, 1] == 0).all()
+
+
+def test_revive_changes_exactly_branch_i():
+    model = DAENet(n_branches=4, resolution=16, encoder_width=2, hidden=H)
+    perturb_(model)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    i = 2
+    model.revive(i)
+    after = model.state_dict()
+    rows = {"encoder.existence_head": slice(i, i + 1), "encoder.pose_head": slice(16 * i, 16 * i + 16)}
+    changed_somewhere = 0
+    for name, old in before.items():
+        new = after[name]
+        head = next((h for h in rows if name.startswith(h)), None)
+        if name.startswith("branches."):
+            mask = torch.zeros_like(old, dtype=torch.bool)
+            mask[i] = True  # branch-major: index i of dimension 0
+        elif head is not None:
+            mask = torch.zeros_like(old, dtype=torch.bool)
+            mask[rows[head]] = True
+        else:
+            assert torch.equal(old, new), f"{name} changed but is not branch {i}'s"
+            continue
+        assert torch.equal(old[~mask], new[~mask]), f"{name}: another branch's values changed"
+        assert not torch.equal(old[mask], new[mask]), f"{name}: branch {i}'s values were kept"
+        changed_somewhere += 1
+    assert changed_somewhere == len([k for k in before if k.startswith("branches.")]) + 4
+
+
+def test_gradients_reach_every_parameter():
+    torch.manual_seed(0)
+    model = DAENet(n_branches=N, resolution=16, encoder_width=2, hidden=H)
+    voxels = (torch.rand(2, 16, 16, 16) > 0.7).float()
+    points = torch.rand(2, 32, 3) - 0.5
+    out = model(voxels, points)
+    loss, _ = total_loss(out.o_sum, out.o_max, (torch.rand(2, 32) > 0.5).float(), out.offsets,
+                         out.existence, gamma=0.01)
+    loss.backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, f"no gradient reaches {name}"
+
+
+def test_query_templates_in_canonical_frame():
+    model = DAENet(n_branches=N, resolution=16, encoder_width=2, hidden=H)
+    grid = torch.rand(5, 3) - 0.5
+    g = model.query_templates(grid)
+    assert g.shape == (N, 5)
+    assert torch.allclose(g[1], model.branches.templates(grid.expand(N, -1, -1).contiguous())[1])
