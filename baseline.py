@@ -1,0 +1,97 @@
+"""The spatial baseline: a segmentation that learns nothing about parts.
+
+Every mIoU in this project is read next to this number. k-means over the training shapes'
+labelled surface points gives N fixed centroids in space; each test point is labelled with
+its nearest centroid, as if the centroids were DAE-Net's N branches; then the same
+branch -> part labelling and mIoU as the paper's Section 4.1 (`evaluate.assign_labels`,
+`evaluate.mean_iou`). If a data set lets this score high, its parts sit at fixed places
+and a high mIoU of DAE-Net there says little.
+
+Fed by: a `ShapeSet` (`toy_data.py`, `paper_data.py`) with labelled surface points.
+Consumed by: `toy_data.py`'s summary, the README's tables, `evaluate.py`'s report.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evaluate import CHUNK_CELLS, apply_mapping, assign_labels, mean_iou
+
+# k-means of the spatial baseline: Lloyd iterations stop when no point changes centroid,
+# or after this many (k-means on a few 3D blobs converges in tens of iterations).
+KMEANS_MAX_ITERATIONS = 100
+# At most this many pooled training points enter k-means (a seeded random subset): 8
+# centroids in 3D are fixed far below a voxel by 10^5 samples, and it bounds the cost on a
+# full ShapeNet category (~10^7 labelled points).
+KMEANS_MAX_POINTS = 100_000
+
+
+
+
+
+def nearest_centroid(points: np.ndarray, centroids: np.ndarray) -> np.ndarray:
+    """Index of the nearest centroid of each point, (P,) from (P, 3) and (C, 3)."""
+    nearest = np.empty(len(points), dtype=np.int64)
+    chunk = max(1, CHUNK_CELLS // len(centroids))
+    for start in range(0, len(points), chunk):
+        block = points[start:start + chunk]  # (B, 3)
+        # |x - c|^2 = |x|^2 - 2 x.c + |c|^2; |x|^2 does not change the argmin.
+        distance = (centroids**2).sum(axis=1)[None, :] - 2 * block @ centroids.T  # (B, C)
+        nearest[start:start + chunk] = distance.argmin(axis=1)
+    return nearest
+
+
+def _kmeans_plus_plus(points: np.ndarray, n_centroids: int,
+                      rng: np.random.Generator) -> np.ndarray:
+    """k-means++ seeding: each new centroid drawn with probability ~ squared distance."""
+    centroids = [points[rng.integers(len(points))]]
+    squared = ((points - centroids[0]) ** 2).sum(axis=1)  # (P,)
+    for _ in range(1, n_centroids):
+        total = squared.sum()
+        if total > 0:
+            pick = rng.choice(len(points), p=squared / total)
+        else:  # every point already sits on a centroid
+            pick = rng.integers(len(points))
+        centroids.append(points[pick])
+        squared = np.minimum(squared, ((points - points[pick]) ** 2).sum(axis=1))
+    return np.stack(centroids)  # (C, 3)
+
+
+def kmeans(points: np.ndarray, n_centroids: int, seed: int = 0) -> np.ndarray:
+    """Lloyd's k-means from k-means++ seeds, (C, 3); an empty cluster keeps its centroid."""
+    rng = np.random.default_rng(seed)
+    points = np.asarray(points, dtype=np.float64)  # (P, 3)
+    centroids = _kmeans_plus_plus(points, n_centroids, rng)  # (C, 3)
+    assignment = nearest_centroid(points, centroids)  # (P,)
+    for _ in range(KMEANS_MAX_ITERATIONS):
+        for c in range(n_centroids):
+            if np.any(assignment == c):
+                centroids[c] = points[assignment == c].mean(axis=0)
+        new_assignment = nearest_centroid(points, centroids)
+        if np.array_equal(new_assignment, assignment):
+            break
+        assignment = new_assignment
+    return centroids
+
+
+def spatial_baseline(train, test, n_centroids: int = 8, seed: int = 0) -> float:
+    """mIoU of a segmentation that knows only *where* points are, not what parts are.
+
+    k-means over the training set's labelled surface points (all shapes pooled) gives
+    n_centroids "branches"; each test point takes its nearest centroid; the branches are
+    labelled with `assign_labels` on the test set (as the model's are) and scored by
+    `mean_iou`.
+    """
+    if train.surface_points is None or test.surface_labels is None:
+        raise ValueError("the spatial baseline needs labelled surface points")
+    pooled = np.concatenate([np.asarray(p, np.float64) for p in train.surface_points])
+    rng = np.random.default_rng(seed)
+    if len(pooled) > KMEANS_MAX_POINTS:
+        pooled = pooled[rng.choice(len(pooled), KMEANS_MAX_POINTS, replace=False)]
+    centroids = kmeans(pooled, n_centroids, seed)  # (C, 3)
+    branch_of_point = [nearest_centroid(np.asarray(p, np.float64).reshape(-1, 3), centroids)
+                       for p in test.surface_points]
+    n_parts = len(test.part_names)
+    mapping = assign_labels(branch_of_point, test.surface_labels, n_centroids, n_parts)
+    predicted = apply_mapping(branch_of_point, mapping)
+    return mean_iou(predicted, test.surface_labels, n_parts)

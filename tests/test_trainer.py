@@ -1,0 +1,122 @@
+"""trainer.py: revive at era start, keep or revert at era end, the run folder and --resume."""
+import json
+import os
+
+import pytest
+import torch
+
+import evaluate
+import trainer
+from toy_data import make_toy_set
+from trainer import TrainConfig, Trainer, branches_to_revive, keep_era
+
+TINY = dict(branches=4, hidden=8, encoder_width=2, iters_per_era=2, eras=2, batch_size=4,
+            points_per_shape=64, iou_points_per_shape=128, n_train=8, n_test=4, minutes=None)
+
+
+@pytest.fixture(scope="module")
+def tiny_data():
+    train = make_toy_set("chair", "train", n_shapes=8, n_surface=64, base_resolution=32)
+    test = make_toy_set("chair", "test", n_shapes=4, n_surface=64, base_resolution=32)
+    return train, test
+
+
+def tiny_trainer(tmp_path, data, **kw):
+    cfg = TrainConfig(**{**TINY, **kw}, out=str(tmp_path), device="cpu")
+    return Trainer(cfg, *data)
+
+
+def test_first_era_revives_everything():
+    assert branches_to_revive([1, 1, 1], torch.tensor([0.0, 0.5, 0.9]), True, 0.1) == ([0, 1, 2], [])
+
+
+def test_revive_picks_the_dead_and_the_oldest():
+    ages, rate = [3, 5, 5, 1], torch.tensor([0.5, 0.05, 0.9, 0.3])
+    # branch 1 is dead (5% < 10%); of the alive ones branches 2 is the oldest (age 5)
+    assert branches_to_revive(ages, rate, False, 0.1) == ([1, 2], [1])
+    # ties between the oldest go to the lowest index
+    assert branches_to_revive([4, 4, 2], torch.tensor([0.5, 0.5, 0.5]), False, 0.1) == ([0], [])
+
+
+def test_keep_rule_with_the_release_tolerance():
+    assert keep_era(0.5, None, 1.05)  # the first era is always kept
+    assert keep_era(0.805, 0.81, 1.05)  # 0.195 < 1.05 * 0.19 = 0.1995
+    assert not keep_era(0.80, 0.81, 1.05)  # 0.200 > 0.1995
+    assert not keep_era(0.805, 0.81, 1.0)  # without tolerance: only a better IoU is kept
+
+
+def test_era_start_ages_and_revives(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data)
+    t.run_era()
+    assert t.history[0]["revived"] == [0, 1, 2, 3] and t.ages == [0, 0, 0, 0]
+    # pretend branch 3 died and branch 1 is the oldest
+    t.ages, t.existence_rate = [2, 6, 1, 3], torch.tensor([0.9, 0.8, 0.7, 0.01])
+    t.kept_iou = 0.0  # so the era is kept whatever it scores
+    t.run_era()
+    r = t.history[1]
+    assert r["revived"] == [1, 3] and r["dead"] == [3]
+    assert t.ages == [3, 0, 2, 0]  # revived branches reset, the others aged by one
+
+
+def test_revert_restores_exactly_the_kept_weights(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data)
+    t.run_era()
+    kept = {k: v.clone() for k, v in t.model.state_dict().items()}
+    t.kept_iou = 1.0  # no era can beat a perfect reconstruction: the next one is reverted
+    t.run_era()
+    assert t.history[1]["decision"] == "revert"
+    for k, v in t.model.state_dict().items():
+        assert torch.equal(v, kept[k]), k
+
+
+def test_without_revive_nothing_is_revived_or_reverted(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data, revive=False, eras=3)
+    t.kept_iou = 1.0
+    for _ in range(3):
+        t.run_era()
+    assert all(r["revived"] == [] and r["decision"] == "keep" for r in t.history)
+
+
+def test_main_writes_the_run_folder_and_resumes(tmp_path, capsys):
+    args = ["--eras", "2", "--iters-per-era", "2", "--n-train", "8", "--n-test", "4",
+            "--branches", "4", "--hidden", "8", "--encoder-width", "2", "--batch-size", "4",
+            "--points-per-shape", "64", "--iou-points-per-shape", "128",
+            "--out", str(tmp_path), "--device", "cpu"]
+    assert trainer.main(args) == 0
+    out = capsys.readouterr().out
+    assert "era 2/2" in out and "test mIoU" in out and "held-out" in out
+    for name in ("checkpoint.pt", "history.json", "config.json", "metrics.json"):
+        assert os.path.isfile(tmp_path / name), name
+    with open(tmp_path / "history.json") as f:
+        assert len(json.load(f)) == 2
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert 0.0 <= metrics["miou"] <= 1.0 and metrics["protocol"] == "held-out"
+    assert trainer.main(args[:1] + ["3"] + args[2:] + ["--resume"]) == 0
+    assert "resuming" in capsys.readouterr().out
+    with open(tmp_path / "history.json") as f:
+        history = json.load(f)
+    assert [r["era"] for r in history] == [0, 1, 2]
+    # evaluate.py scores the run's test split from its checkpoint
+    assert evaluate.main(["--checkpoint", str(tmp_path / "checkpoint.pt"),
+                          "--json", str(tmp_path / "eval.json")]) == 0
+    result = json.loads((tmp_path / "eval.json").read_text())
+    assert {"miou", "per_part_iou", "mapping", "n_shapes"} <= set(result)
+    assert result["n_shapes"] == 4 and len(result["mapping"]) == 4
+    assert 0.0 <= result["miou"] <= 1.0
+
+
+def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
+    assert evaluate.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert evaluate.main(["--checkpoint", str(tmp_path / "bad.pt")]) == 2
+    err = capsys.readouterr().err
+    assert "no checkpoint at" in err and "not a readable DAE-Net checkpoint" in err
+
+
+def test_bad_options_exit_with_status_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        trainer.main(["--branches", "0"])
+    assert e.value.code == 2 and "branches" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        trainer.main(["--category", "spaceship"])
+    assert e.value.code == 2 and "unknown toy category" in capsys.readouterr().err
