@@ -1,0 +1,158 @@
+"""Tests of toy_data.py: determinism, grid/point agreement, surface labels, variation, errors."""
+import numpy as np
+import pytest
+import torch
+
+import toy_data
+from toy_data import (CATEGORIES, box, cell_centres, cylinder, ellipsoid, frustum, make_toy_set,
+                      max_pool_grid)
+
+SMALL = dict(n_shapes=4, n_points=512, n_surface=256)  # a few shapes: each call ~50 ms
+
+
+def _cells(points, R):
+    """Grid index of the cell containing each point, (n, 3)."""
+    return np.clip(np.floor((np.asarray(points) + 0.5) * R).astype(int), 0, R - 1)
+
+
+def _assert_same(a, b):
+    for name in ("voxels", "points", "values"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert all(np.array_equal(p, q) for p, q in zip(a.surface_points, b.surface_points))
+    assert all(np.array_equal(p, q) for p, q in zip(a.surface_labels, b.surface_labels))
+    assert a.structures == b.structures and a.names == b.names
+
+
+def test_cell_centres_and_max_pool_by_hand():
+    assert np.allclose(cell_centres([0, 15], 16), [-0.5 + 1 / 32, 0.5 - 1 / 32])
+    fine = np.zeros((4, 4, 4), dtype=bool)
+    fine[3, 0, 2] = True  # lies in coarse cell (1, 0, 1)
+    coarse = max_pool_grid(fine, 2)
+    assert coarse.shape == (2, 2, 2) and coarse.sum() == 1 and coarse[1, 0, 1]
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_deterministic_per_seed_and_split(category):
+    a = make_toy_set(category, "train", seed=3, **SMALL)
+    _assert_same(a, make_toy_set(category, "train", seed=3, **SMALL))
+    for other in (make_toy_set(category, "train", seed=4, **SMALL),
+                  make_toy_set(category, "test", seed=3, **SMALL)):
+        assert not torch.equal(a.voxels, other.voxels)
+        assert not np.array_equal(a.surface_points[0], other.surface_points[0])
+    # shape i depends only on (seed, split, category, i): a smaller set is a prefix
+    prefix = make_toy_set(category, "train", seed=3, **{**SMALL, "n_shapes": 2})
+    assert torch.equal(prefix.voxels, a.voxels[:2]) and torch.equal(prefix.points, a.points[:2])
+
+
+def test_layout_dtypes_and_dataset_interface():
+    data = make_toy_set("chair", **SMALL)
+    assert data.voxels.shape == (4, 16, 16, 16)
+    assert data.points.shape == (4, 512, 3) and data.values.shape == (4, 512)
+    assert data.voxels.dtype == data.points.dtype == data.values.dtype == torch.float32
+    assert set(data.voxels.unique().tolist()) <= {0.0, 1.0}
+    assert set(data.values.unique().tolist()) == {0.0, 1.0}
+    assert data.surface_points[0].shape == (256, 3) and data.surface_points[0].dtype == np.float32
+    assert data.surface_labels[0].dtype == np.int64 and data.part_names == CATEGORIES["chair"]
+    assert len(data) == 4 and [t.shape for t in data[1]] == [(16, 16, 16), (512, 3), (512,)]
+    batch = next(iter(torch.utils.data.DataLoader(data, batch_size=2)))
+    assert batch[0].shape == (2, 16, 16, 16)
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_points_are_cell_centres_matching_the_voxels(category):
+    data = make_toy_set(category, **SMALL)
+    for s in range(len(data)):
+        points = data.points[s].numpy()
+        k = (points + 0.5) * 16 - 0.5  # grid index of a cell centre
+        assert np.allclose(k, np.round(k), atol=1e-5)
+        cells = _cells(points, 16)
+        assert len(np.unique(cells, axis=0)) == len(cells)  # no cell drawn twice
+        looked_up = data.voxels[s].numpy()[cells[:, 0], cells[:, 1], cells[:, 2]]
+        assert np.array_equal(looked_up, data.values[s].numpy())
+
+
+def test_query_cells_cover_the_surface_band_first():
+    data = make_toy_set("table", n_shapes=2, n_points=2048, n_surface=64)
+    for s in range(2):
+        grid = data.voxels[s].numpy() > 0
+        band = toy_data._dilate(grid) & toy_data._dilate(~grid)  # (16, 16, 16)
+        drawn = np.zeros_like(grid)
+        cells = _cells(data.points[s].numpy(), 16)
+        drawn[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+        if band.sum() <= 2048:
+            assert drawn[band].all()  # every near-surface cell is a query point
+        else:
+            assert drawn[band].sum() == 2048
+
+
+def test_coarser_grids_are_max_pooled():
+    fine = make_toy_set("lamp", voxel_resolution=32, sample_resolution=32, **SMALL)
+    coarse = make_toy_set("lamp", voxel_resolution=16, sample_resolution=32, **SMALL)
+    pooled = np.stack([max_pool_grid(v.numpy(), 2) for v in fine.voxels])
+    assert np.array_equal(pooled, coarse.voxels.numpy())
+    for s in range(len(coarse)):  # a point occupied at 32^3 lies in an occupied 16^3 cell
+        inside = coarse.points[s][coarse.values[s] > 0].numpy()
+        cells = _cells(inside, 16)
+        assert coarse.voxels[s].numpy()[cells[:, 0], cells[:, 1], cells[:, 2]].all()
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_surface_points_lie_on_the_outer_surface(category):
+    data = make_toy_set(category, voxel_resolution=64, sample_resolution=16, **SMALL)
+    for s in range(len(data)):
+        grid = np.pad(data.voxels[s].numpy() > 0, 1)  # (66, 66, 66), index + 1
+        cells = _cells(data.surface_points[s], 64) + 1
+        offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * 3, indexing="ij"), -1)
+        offsets = offsets.reshape(-1, 3)  # (27, 3)
+        around = (cells[:, None, :] + offsets).reshape(-1, 3)
+        near = grid[around[:, 0], around[:, 1], around[:, 2]].reshape(-1, 27)  # (Q, 27)
+        assert near.any(axis=1).all(), "a surface point with no occupied cell around it"
+        assert (~near).any(axis=1).all(), "a surface point buried inside the shape"
+
+
+@pytest.mark.parametrize("kind", ["box", "cylinder", "frustum", "ellipsoid"])
+def test_primitive_surface_samples_lie_on_the_surface(kind):
+    make = {"box": lambda: box((0.1, 0, 0), (0.2, 0.4, 0.3), 0),
+            "cylinder": lambda: cylinder((0, 0.1, 0), 0.15, 0.4, 0),
+            "frustum": lambda: frustum((0, 0, 0.1), 0.3, 0.1, 0.3, 0),
+            "ellipsoid": lambda: ellipsoid((0, 0, 0), (0.3, 0.1, 0.2), 0)}
+    prim = make[kind]()
+    points = prim.sample_surface(2000, np.random.default_rng(0))
+    assert np.abs(prim.depth(points)).max() < 1e-9
+    assert prim.depth(prim.centre[None])[0] > 0 and prim.depth(prim.centre[None] + 1.0)[0] < 0
+
+
+def test_surface_samples_are_uniform_by_area_and_hide_inner_faces():
+    a = box((0, 0, 0), (0.2, 0.4, 0.6), 0)
+    b = box((0, 0.25, 0), (0.1, 0.3, 0.1), 1)  # pokes out of a's top face (y = 0.2)
+    points = a.sample_surface(30000, np.random.default_rng(0))
+    on_x_face = np.isclose(np.abs(points[:, 0]), 0.1).mean()
+    assert abs(on_x_face - 0.4 * 0.6 / (0.4 * 0.6 + 0.2 * 0.6 + 0.2 * 0.4)) < 0.01
+    q, labels = toy_data.sample_surface([a, b], 500, np.random.default_rng(1))
+    assert set(labels.tolist()) == {0, 1}
+    assert (a.depth(q) <= toy_data.INSIDE_MARGIN).all()
+    assert (b.depth(q) <= toy_data.INSIDE_MARGIN).all()
+    assert (q[labels == 1, 1] >= 0.2 - 1e-6).all()  # only b's part above a's top survives
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_every_part_label_and_several_structures_occur(category):
+    data = make_toy_set(category, n_shapes=40, n_points=64, n_surface=128, base_resolution=32)
+    labels = np.concatenate(data.surface_labels)
+    assert labels.min() >= 0 and labels.max() < len(CATEGORIES[category])
+    assert set(labels.tolist()) == set(range(len(CATEGORIES[category])))
+    assert len(set(data.structures)) >= 2
+    assert all(s.startswith(category + "/") for s in data.structures)
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(ValueError, match="category.*chair"):
+        make_toy_set("sofa")
+    with pytest.raises(ValueError, match="split"):
+        make_toy_set("chair", split="val")
+    with pytest.raises(ValueError, match=r"voxel_resolution.*\[16, 32, 64\].*20"):
+        make_toy_set("chair", voxel_resolution=20)
+    with pytest.raises(ValueError, match="sample_resolution"):
+        make_toy_set("chair", sample_resolution=20)
+    with pytest.raises(ValueError, match="n_points"):
+        make_toy_set("chair", n_points=16 ** 3 + 1)
