@@ -447,14 +447,40 @@ def print_report(result: dict, baseline: float | None = None) -> None:
              if match else ""))
 
 
-def main(argv=None) -> int:
-    """python evaluate.py --checkpoint RUN/checkpoint.pt [--json FILE]"""
-    import argparse
+def report(model, test, protocol: str, json_path: str | None = None) -> dict:
+    """Score `model` on `test`, print it and write it as JSON. Without labelled points (e.g. a
+    user's own shapes) only the reconstruction IoU of O_max > 0.5 is reported."""
     import json
+
+    from trainer import measure  # late import: trainer.py imports this file
+
+    if test is None:
+        print("no test shapes given: nothing to score (see --test-data)")
+        return {}
+    recon_iou, _ = measure(model, test.voxels, test.points, test.values, test.points.shape[1])
+    if test.surface_points is not None:
+        result = evaluate_model(model, test, protocol)
+        print_report(result)
+    else:
+        result = {"n_shapes": len(test), "protocol": protocol}
+        print(f"no labelled points in the test data: reconstruction only ({len(test)} shapes)")
+    result["recon_iou"] = recon_iou
+    print(f"  reconstruction IoU (O_max > 0.5 at the query points): {recon_iou:.4f}")
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+def main(argv=None) -> int:
+    """python evaluate.py --checkpoint RUN/checkpoint.pt [--data FILE] [--json FILE]"""
+    import argparse
     import sys
 
     ap = argparse.ArgumentParser(description="Score a trained DAE-Net on its test shapes.")
     ap.add_argument("--checkpoint", required=True, help="RUN/checkpoint.pt written by trainer.py")
+    ap.add_argument("--data", default=None,
+                    help="a BAE-Net HDF5 test file (points/ beside it); default: the run's test split")
     ap.add_argument("--json", default=None, help="also write the result to this file")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     args = ap.parse_args(argv)
@@ -462,16 +488,17 @@ def main(argv=None) -> int:
 
     try:
         model, cfg, _ = load_checkpoint(args.checkpoint, args.device)
-    except (FileNotFoundError, ValueError) as e:
+        if args.data:
+            from paper_data import load_hdf5_set
+            test = load_hdf5_set(args.data, sample_resolution=cfg.sample_resolution,
+                                 voxel_resolution=cfg.voxel_resolution)
+        else:
+            test = load_data(cfg)[1]
+    except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"evaluate.py: {e}", file=sys.stderr)
         return 2
-    _, test = load_data(cfg)
     protocol = "transductive" if cfg.transductive else "held-out"
-    result = evaluate_model(model, test, protocol)
-    print_report(result)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+    report(model, test, protocol, args.json)
     return 0
 
 

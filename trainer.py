@@ -39,6 +39,8 @@ class TrainConfig:
 
     # --- data ---
     category: str = DEFAULT_CATEGORY  # toy category (toy_data.CATEGORIES); paper: one model per category
+    data: str = ""  # a BAE-Net HDF5 training file (paper_data.py); "" = the toy category
+    test_data: str = ""  # with `data`: the HDF5 test file, labelled points in points/ beside it
     data_seed: int = 0  # seed of the toy shapes (fixed, so runs with other `seed`s see the same data)
     n_train: int = 256  # training shapes; paper: the whole category (55 to 5,263 shapes)
     n_test: int = 100  # held-out shapes that carry part labels, for the test mIoU
@@ -88,16 +90,36 @@ class TrainConfig:
                 raise ValueError(f"--{name} must be >= 0, got {getattr(self, name)}")
         if self.lr <= 0 or (self.minutes is not None and self.minutes <= 0):
             raise ValueError(f"--lr and --minutes must be > 0, got {self.lr}, {self.minutes}")
-        if self.category not in CATEGORIES:
+        for name in ("voxel_resolution", "sample_resolution"):
+            if getattr(self, name) not in (16, 32, 64):
+                raise ValueError(f"--{name.replace('_', '-')} must be 16, 32 or 64, got {getattr(self, name)}")
+        if self.sample_resolution > 16 and self.points_per_shape > self.sample_resolution ** 3:
+            raise ValueError(f"--points-per-shape {self.points_per_shape} is more than the grid holds")
+        for name in ("data", "test_data"):
+            if getattr(self, name) and not os.path.isfile(getattr(self, name)):
+                raise ValueError(f"--{name.replace('_', '-')}: no such file {getattr(self, name)}")
+        if self.test_data and not self.data:
+            raise ValueError("--test-data goes with --data (the toy data brings its own test split)")
+        if not self.data and self.category not in CATEGORIES:
             raise ValueError(f"unknown toy category {self.category!r}; choose from {sorted(CATEGORIES)}")
 
     def run_dir(self) -> str:
-        return self.out or os.path.join("runs", f"{self.category}-{self.seed}")
+        name = os.path.splitext(os.path.basename(self.data))[0] if self.data else self.category
+        return self.out or os.path.join("runs", f"{name}-{self.seed}")
+
+    def data_name(self) -> str:
+        return self.data if self.data else f"toy '{self.category}'"
 
 
 # ----------------------------------------------------------------------------- data
-def load_data(cfg: TrainConfig) -> tuple[ShapeSet, ShapeSet]:
-    """(training shapes, labelled test shapes) for the config's toy category."""
+def load_data(cfg: TrainConfig) -> tuple[ShapeSet, ShapeSet | None]:
+    """(training shapes, labelled test shapes): the toy category's splits, or the paper's
+    HDF5 files (`--data`, `--test-data`; no test set without `--test-data`)."""
+    if cfg.data:
+        from paper_data import load_hdf5_set  # needs h5py, which the toy path does not
+        res = dict(sample_resolution=cfg.sample_resolution, voxel_resolution=cfg.voxel_resolution)
+        train = load_hdf5_set(cfg.data, with_labels=False, **res)
+        return train, (load_hdf5_set(cfg.test_data, **res) if cfg.test_data else None)
     common = dict(category=cfg.category, seed=cfg.data_seed, voxel_resolution=cfg.voxel_resolution,
                   sample_resolution=cfg.sample_resolution)
     train = make_toy_set(split="train", n_shapes=cfg.n_train, **common)
@@ -325,6 +347,15 @@ HELP = {
 }
 
 
+# `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.
+# gamma still has to be chosen per category (OFFICIAL_NOTES.md lists the release's values).
+PAPER_SETTINGS = dict(
+    branches=16, eras=32, iters_per_era=125_000, batch_size=16, lr=2e-4,  # paper, Section 3.4
+    voxel_resolution=64, sample_resolution=32, points_per_shape=8192,  # release: 64^3 input
+    hidden=64, encoder_width=16, outside_clamp=0.1, mask_offsets=True, warmup=True,  # release
+    minutes=None)
+
+
 def _optional_float(text: str) -> float | None:
     return None if text.lower() in ("none", "off") else float(text)
 
@@ -344,6 +375,11 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         else:
             ap.add_argument(flag, type=type(default), default=default, help=help_text)
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last era")
+    ap.add_argument("--paper", action="store_true",
+                    help="start from the paper's settings (N=16, 64^3, 2N eras of 125,000 steps: a GPU job)")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--paper" in argv:
+        ap.set_defaults(**PAPER_SETTINGS)
     a = ap.parse_args(argv)
     if a.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: no CUDA device is available here")
@@ -372,14 +408,13 @@ def main(argv=None) -> int:
             return 2
         print(f"resuming {ckpt_path} after era {trainer.era} (step {trainer.step})")
     protocol = "transductive" if cfg.transductive else "held-out"
-    print(f"DAE-Net on toy '{cfg.category}': {len(train)} training shapes, {len(test)} test shapes "
-          f"({protocol}), N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device}, "
+    n_test = f"{len(test)} test shapes ({protocol})" if test is not None else "no test file"
+    print(f"DAE-Net on {cfg.data_name()}: {len(train)} training shapes, {n_test}, "
+          f"N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device}, "
           f"data ready in {time.time() - t0:.1f} s", flush=True)
     trainer.fit()
-    from evaluate import evaluate_model, print_report  # late import: evaluate.py imports this file
-    result = evaluate_model(trainer.model, test, protocol=protocol)
-    write_json(result, os.path.join(trainer.dir, "metrics.json"))
-    print_report(result)
+    from evaluate import report  # late import: evaluate.py imports this file
+    report(trainer.model, test, protocol, os.path.join(trainer.dir, "metrics.json"))
     print(f"run folder: {trainer.dir} ({time.time() - t0:.0f} s in all)")
     return 0
 

@@ -120,3 +120,30 @@ def test_bad_options_exit_with_status_2(capsys):
     with pytest.raises(SystemExit) as e:
         trainer.main(["--category", "spaceship"])
     assert e.value.code == 2 and "unknown toy category" in capsys.readouterr().err
+
+
+SAMPLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared",
+                      "data", "samplechair", "samplechair_vox.hdf5")
+
+
+@pytest.mark.skipif(not os.path.isfile(SAMPLE), reason="../shared/data/samplechair is absent")
+def test_main_trains_on_the_paper_sample_chairs(tmp_path, capsys):
+    pytest.importorskip("h5py")
+    args = ["--data", SAMPLE, "--test-data", SAMPLE, "--eras", "2", "--iters-per-era", "2",
+            "--branches", "4", "--hidden", "8", "--encoder-width", "2", "--batch-size", "2",
+            "--points-per-shape", "64", "--out", str(tmp_path), "--device", "cpu"]
+    assert trainer.main(args) == 0
+    out = capsys.readouterr().out
+    assert "3 training shapes" in out and "reconstruction only" in out
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["n_shapes"] == 3 and 0.0 <= metrics["recon_iou"] <= 1.0
+    assert evaluate.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--data", SAMPLE]) == 0
+
+
+def test_paper_flag_sets_the_papers_settings():
+    cfg, _ = trainer.parse_args(["--paper", "--gamma", "0.01", "--device", "cpu"])
+    assert (cfg.branches, cfg.eras, cfg.iters_per_era, cfg.lr, cfg.voxel_resolution) == \
+        (16, 32, 125_000, 2e-4, 64)
+    assert cfg.gamma == 0.01 and cfg.outside_clamp == 0.1
+    cfg, _ = trainer.parse_args(["--paper", "--branches", "8", "--device", "cpu"])
+    assert cfg.branches == 8 and cfg.eras == 32  # explicit options still win
