@@ -483,22 +483,31 @@ def main(argv=None) -> int:
                     help="a BAE-Net HDF5 test file (points/ beside it); default: the run's test split")
     ap.add_argument("--json", default=None, help="also write the result to this file")
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--figures", nargs="?", const="", default=None, metavar="DIR",
+                    help="also (re)draw the run's figures into DIR (default: RUN/figures)")
     args = ap.parse_args(argv)
     from trainer import load_checkpoint, load_data  # late import: trainer.py imports this file
 
     try:
-        model, cfg, _ = load_checkpoint(args.checkpoint, args.device)
+        model, cfg, ckpt = load_checkpoint(args.checkpoint, args.device)
+        train, test = load_data(cfg)
         if args.data:
             from paper_data import load_hdf5_set
             test = load_hdf5_set(args.data, sample_resolution=cfg.sample_resolution,
                                  voxel_resolution=cfg.voxel_resolution)
-        else:
-            test = load_data(cfg)[1]
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"evaluate.py: {e}", file=sys.stderr)
         return 2
     protocol = "transductive" if cfg.transductive else "held-out"
     report(model, test, protocol, args.json)
+    if args.figures is not None and test is not None:
+        import os
+
+        from visualize import draw_all
+        out = args.figures or os.path.join(os.path.dirname(os.path.abspath(args.checkpoint)), "figures")
+        paths = draw_all(model, train, test, ckpt.get("history", []), out,
+                         existence_rate=ckpt.get("existence_rate"))
+        print(f"figures: {out} ({len(paths)} files)")
     return 0
 
 

@@ -78,6 +78,8 @@ class TrainConfig:
     device: str = field(default_factory=lambda: "cuda" if torch.cuda.is_available() else "cpu")
     out: str = ""  # run folder; "" = runs/<category>-<seed>
     log_every: int = 0  # also print a progress line every this many steps (0 = once per era)
+    threads: int = 0  # CPU threads for torch; 0 = torch's default (all cores)
+    figures: bool = True  # draw the figures (visualize.py) into the run folder at the end
 
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
@@ -396,6 +398,8 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
 def main(argv=None) -> int:
     cfg, args = parse_args(argv)
     torch.set_flush_denormal(True)  # saturated sigmoids make denormal floats, slow on x86 CPUs
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     t0 = time.time()
     train, test = load_data(cfg)
     trainer = Trainer(cfg, train, test)
@@ -415,6 +419,12 @@ def main(argv=None) -> int:
     trainer.fit()
     from evaluate import report  # late import: evaluate.py imports this file
     report(trainer.model, test, protocol, os.path.join(trainer.dir, "metrics.json"))
+    if cfg.figures and test is not None:
+        from visualize import draw_all
+        out = os.path.join(trainer.dir, "figures")
+        paths = draw_all(trainer.model, train, test, trainer.history, out,
+                         existence_rate=trainer.existence_rate)
+        print(f"figures: {out} ({len(paths)} files)")
     print(f"run folder: {trainer.dir} ({time.time() - t0:.0f} s in all)")
     return 0
 

@@ -85,7 +85,8 @@ def test_main_writes_the_run_folder_and_resumes(tmp_path, capsys):
     assert trainer.main(args) == 0
     out = capsys.readouterr().out
     assert "era 2/2" in out and "test mIoU" in out and "held-out" in out
-    for name in ("checkpoint.pt", "history.json", "config.json", "metrics.json"):
+    for name in ("checkpoint.pt", "history.json", "config.json", "metrics.json",
+                 "figures/segmentation.png", "figures/templates.png", "figures/curves.png"):
         assert os.path.isfile(tmp_path / name), name
     with open(tmp_path / "history.json") as f:
         assert len(json.load(f)) == 2
@@ -98,7 +99,9 @@ def test_main_writes_the_run_folder_and_resumes(tmp_path, capsys):
     assert [r["era"] for r in history] == [0, 1, 2]
     # evaluate.py scores the run's test split from its checkpoint
     assert evaluate.main(["--checkpoint", str(tmp_path / "checkpoint.pt"),
-                          "--json", str(tmp_path / "eval.json")]) == 0
+                          "--json", str(tmp_path / "eval.json"),
+                          "--figures", str(tmp_path / "redrawn")]) == 0
+    assert os.path.isfile(tmp_path / "redrawn" / "clusters.png")
     result = json.loads((tmp_path / "eval.json").read_text())
     assert {"miou", "per_part_iou", "mapping", "n_shapes"} <= set(result)
     assert result["n_shapes"] == 4 and len(result["mapping"]) == 4
