@@ -168,14 +168,17 @@ def segmentation_grid(model, shapes, path: str, n_shapes: int = 6,
     drawn = {"indices": indices, "truth_colours": [], "branch_colours": [], "face_colours": [],
              "meshes": meshes}
     for c, s in enumerate(indices):
-        points, labels = shown.surface_points[c], shown.surface_labels[c]
+        points = shown.surface_points[c]
+        truth = UNLABELLED_RGB[None].repeat(len(points), 0) if shown.surface_labels is None \
+            else PART_COLOURS[shown.surface_labels[c]]
         ax = new_axes(fig, cell[0, c], title=shown.names[c])
-        drawn["truth_colours"].append(draw_points(ax, points, PART_COLOURS[labels]))
+        drawn["truth_colours"].append(draw_points(ax, points, truth))
         ax = new_axes(fig, cell[1, c])
         drawn["branch_colours"].append(draw_points(ax, points, branch_rgb(branch_of_point[c])))
         ax = new_axes(fig, cell[2, c])
         drawn["face_colours"].append(draw_mesh(ax, meshes[c]))
-    legend(fig, PART_COLOURS, shapes.part_names, "upper center", "ground-truth parts")
+    if shapes.part_names is not None:
+        legend(fig, PART_COLOURS, shapes.part_names, "upper center", "ground-truth parts")
     used = sorted(set(np.concatenate(branch_of_point).tolist()))
     legend(fig, branch_rgb(used), [f"branch {i}" for i in used], "lower center", "branches")
     for row, label in enumerate(["ground truth", "branch argmax$_i$ $O_i(p)$",
@@ -329,6 +332,27 @@ def clusters_figure(model, shapes, path: str, max_groups: int = 6, members: int 
     return drawn
 
 
+UNLABELLED_RGB = np.array([0.6, 0.6, 0.6])  # points of shapes that carry no part labels
+
+
+def with_surface_points(shapes):
+    """Shapes without labelled points (e.g. a user's own collection) get the centres of their
+    surface voxels instead (occupied cells with an empty 6-neighbour), unlabelled, so the
+    figures can still colour points by branch."""
+    if shapes.surface_points is not None:
+        return shapes
+    R = shapes.voxels.shape[-1]
+    occupied = shapes.voxels.numpy() > 0.5  # (S, R, R, R)
+    padded = np.pad(occupied, ((0, 0), (1, 1), (1, 1), (1, 1)))
+    inner = np.ones_like(occupied)
+    for axis in (1, 2, 3):
+        for step in (-1, 1):
+            inner &= np.roll(padded, step, axis=axis)[:, 1:-1, 1:-1, 1:-1]
+    points = [((np.argwhere(o & ~i) + 0.5) / R - 0.5).astype(np.float32)
+              for o, i in zip(occupied, inner)]
+    return replace(shapes, surface_points=points)
+
+
 SHAPES_SHOWN = 6  # columns of the segmentation figure: few enough to mesh in a few seconds
 N_MESHES = 3  # segmented PLY meshes written by draw_all, of the shapes in the first columns
 
@@ -339,6 +363,7 @@ def draw_all(model, train_shapes, test_shapes, history: list, out_dir: str,
     existence_rate (N,): the training-set rates if already known (else computed)."""
     os.makedirs(os.path.join(out_dir, "meshes"), exist_ok=True)
     join = lambda name: os.path.join(out_dir, name)
+    test_shapes = with_surface_points(test_shapes)
     shown = varied_shapes(test_shapes, SHAPES_SHOWN)
     drawn = segmentation_grid(model, test_shapes, join("segmentation.png"), indices=shown)
     templates_figure(model, train_shapes, join("templates.png"), existence_rate)

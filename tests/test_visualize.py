@@ -130,3 +130,17 @@ def test_draw_all_writes_every_file(tmp_path, shapes, make):
         assert os.path.getsize(p) > 0
     if make is awake_model:
         assert all(len(ms.read_ply(p)[1]) > 0 for p in plys)
+
+
+def test_unlabelled_shapes_get_their_surface_voxels_as_points():
+    from toy_data import ShapeSet
+    voxels = torch.zeros(1, 16, 16, 16)
+    voxels[0, 4:8, 4:8, 4:8] = 1  # a solid 4^3 cube: 4^3 - 2^3 = 56 surface cells
+    shapes = ShapeSet(voxels=voxels, points=torch.zeros(1, 1, 3), values=torch.zeros(1, 1),
+                      surface_points=None, surface_labels=None, part_names=None, names=["c"],
+                      structures=None)
+    points = vz.with_surface_points(shapes).surface_points[0]
+    assert points.shape == (56, 3)
+    cells = np.round((points + 0.5) * 16 - 0.5).astype(int)
+    assert cells.min() == 4 and cells.max() == 7
+    assert not any((c > 4).all() and (c < 7).all() for c in cells)  # no interior cell
