@@ -450,9 +450,7 @@ def print_report(result: dict, baseline: float | None = None) -> None:
 def report(model, test, protocol: str, json_path: str | None = None) -> dict:
     """Score `model` on `test`, print it and write it as JSON. Without labelled points (e.g. a
     user's own shapes) only the reconstruction IoU of O_max > 0.5 is reported."""
-    import json
-
-    from trainer import measure  # late import: trainer.py imports this file
+    from trainer import measure, write_json  # late import: trainer.py imports this file
 
     if test is None:
         print("no test shapes given: nothing to score (see --test-data)")
@@ -467,8 +465,7 @@ def report(model, test, protocol: str, json_path: str | None = None) -> dict:
     result["recon_iou"] = recon_iou
     print(f"  reconstruction IoU (O_max > 0.5 at the query points): {recon_iou:.4f}")
     if json_path:
-        with open(json_path, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json(result, json_path)  # atomically: a killed run leaves no half a file
     return result
 
 
@@ -486,6 +483,11 @@ def main(argv=None) -> int:
     ap.add_argument("--figures", nargs="?", const="", default=None, metavar="DIR",
                     help="also (re)draw the run's figures into DIR (default: RUN/figures)")
     args = ap.parse_args(argv)
+    import torch
+
+    if args.device == "cuda" and not torch.cuda.is_available():
+        ap.error("--device cuda: no CUDA device is available here")
+    from toy_data import check_shape_set
     from trainer import load_checkpoint, load_data  # late import: trainer.py imports this file
 
     try:
@@ -495,8 +497,11 @@ def main(argv=None) -> int:
             from paper_data import load_hdf5_set
             test = load_hdf5_set(args.data, sample_resolution=cfg.sample_resolution,
                                  voxel_resolution=cfg.voxel_resolution)
+        if test is not None:
+            check_shape_set(test, f"test data ({args.data or cfg.test_data or cfg.data_name()})",
+                            cfg.voxel_resolution)
     except (FileNotFoundError, ValueError, ImportError) as e:
-        print(f"evaluate.py: {e}", file=sys.stderr)
+        print(f"evaluate.py: {' '.join(str(e).split())}", file=sys.stderr)  # one line, no traceback
         return 2
     protocol = "transductive" if cfg.transductive else "held-out"
     report(model, test, protocol, args.json)

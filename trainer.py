@@ -13,14 +13,23 @@ Fed by: `toy_data.py` (or `paper_data.py`) -> `branches.DAENet` -> `losses.total
 Feeds: `evaluate.py` (the test mIoU printed at the end) and the run folder
 (`checkpoint.pt`, `history.json`, `config.json`).
 
-`python trainer.py` trains on the default toy category and prints the test mIoU.
+`python trainer.py` trains on the default toy category and prints the test mIoU. Bad input
+(options, data, a checkpoint of another run) stops it before the first step with one line
+on stderr and status 2. Ctrl-C stops it between two steps (status 130) and prints the
+`--resume` command; a run killed at any moment loses at most the era in progress, and a
+resumed run ends with the same weights, bit for bit on the CPU, as an uninterrupted one.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
 import os
+import shlex
+import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field, fields
 
@@ -28,9 +37,14 @@ import torch
 
 from branches import DAENet
 from losses import ALPHA, BETA, era_warmup_weight, total_loss
-from toy_data import CATEGORIES, DEFAULT_CATEGORY, ShapeSet, make_toy_set
+from toy_data import CATEGORIES, DEFAULT_CATEGORY, ShapeSet, check_shape_set, make_toy_set
 
 OCCUPIED = 0.5  # a point is reconstructed as inside when O_max(p) > 0.5 (IoU, Section 3.3)
+
+
+def option(name: str) -> str:
+    """The command-line option of a TrainConfig field: iters_per_era -> --iters-per-era."""
+    return "--" + name.replace("_", "-")
 
 
 @dataclass
@@ -87,11 +101,23 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
-        for name in ["gamma", "alpha", "beta"]:
+        for name in ["seed", "data_seed", "log_every", "threads"]:
             if getattr(self, name) < 0:
-                raise ValueError(f"--{name} must be >= 0, got {getattr(self, name)}")
-        if self.lr <= 0 or (self.minutes is not None and self.minutes <= 0):
-            raise ValueError(f"--lr and --minutes must be > 0, got {self.lr}, {self.minutes}")
+                raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
+        for name in ["gamma", "alpha", "beta"]:
+            value = getattr(self, name)
+            if not 0 <= value < math.inf:  # `not` so that nan is refused too
+                raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")
+        for name in ["lr", "keep_tolerance"]:
+            value = getattr(self, name)
+            if not 0 < value < math.inf:
+                raise ValueError(f"{option(name)} must be a finite number > 0, got {value}")
+        if self.minutes is not None and not self.minutes > 0:
+            raise ValueError(f"--minutes must be > 0 (or 'none'), got {self.minutes}")
+        if not 0 <= self.dead_threshold <= 1:  # a fraction of shapes
+            raise ValueError(f"--dead-threshold must be in [0, 1], got {self.dead_threshold}")
+        if self.outside_clamp is not None and not 0 <= self.outside_clamp < 1:  # an occupancy
+            raise ValueError(f"--outside-clamp must be in [0, 1) or 'none', got {self.outside_clamp}")
         for name in ("voxel_resolution", "sample_resolution"):
             if getattr(self, name) not in (16, 32, 64):
                 raise ValueError(f"--{name.replace('_', '-')} must be 16, 32 or 64, got {getattr(self, name)}")
@@ -184,39 +210,165 @@ def keep_era(iou: float, kept_iou: float | None, tolerance: float) -> bool:
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def save_atomically(obj, path: str) -> None:
-    """Write to a temporary file in the same folder, then rename: a reader never sees half a file."""
+def _write_atomically(path: str, write, mode: str) -> None:
+    """Write to a temporary file in the same folder, flush it to the disk, then rename it over
+    `path`: a reader, or a run killed at any moment, sees the old file or the new one, never
+    half of one. A killed run's stale `*.tmp<pid>` file is never read, only overwritten."""
     tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, mode) as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, Ctrl-C: leave no temporary file behind
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def save_atomically(obj, path: str) -> None:
+    _write_atomically(path, lambda f: torch.save(obj, f), "wb")
 
 
 def write_json(obj, path: str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
+    _write_atomically(path, lambda f: json.dump(obj, f, indent=1), "w")
+
+
+def prepare_run_dir(path: str) -> None:
+    """Create the run folder and write a probe file in it: an unwritable --out fails now, with
+    its name, not after the first era's work."""
+    probe = os.path.join(path, f".write-probe{os.getpid()}")
+    try:
+        os.makedirs(path, exist_ok=True)
+        with open(probe, "w") as f:
+            f.write("probe")
+        os.remove(probe)
+    except OSError as e:
+        raise ValueError(f"cannot write to the run folder {path!r} ({e.strerror or e}); "
+                         "choose another --out") from e
+
+
+RUN_FILES = ("checkpoint.pt", "history.json", "config.json", "metrics.json")
+
+
+def remove_stale_temporaries(folder: str) -> list[str]:
+    """Delete the `<run file>.tmp<pid>` files that killed runs left in `folder` (a paper-size one
+    is as big as a checkpoint); those of a live process stay. POSIX only. Returns the names."""
+    if os.name != "posix":  # os.kill(pid, 0) only asks "is it alive?" on POSIX
+        return []
+    stale = []
+    for name in os.listdir(folder):
+        stem, _, pid = name.rpartition(".tmp")
+        if stem in RUN_FILES and pid.isdigit() and not _alive(int(pid)):
+            os.remove(os.path.join(folder, name))
+            stale.append(name)
+    return stale
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, someone else's
+        return True
+    return True
 
 
 def build_model(cfg: TrainConfig) -> DAENet:
     return DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
 
 
+def _first_line(e: Exception) -> str:
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0] if text else ''}"
+
+
+def state_mismatch(expected: dict, got) -> str:
+    """Why the weights `got` do not fit a model with the state dict `expected` ('' if they do)."""
+    if not isinstance(got, dict):
+        return f"the weights are a {type(got).__name__}, not a state dict"
+    missing = [k for k in expected if k not in got]
+    unexpected = [k for k in got if k not in expected]
+    shape = lambda x: tuple(x.shape) if torch.is_tensor(x) else type(x).__name__
+    resized = [f"{k} is {shape(got[k])}, not {shape(v)}" for k, v in expected.items()
+               if k in got and shape(got[k]) != shape(v)]
+    problems = ([f"missing {missing[:3]}"] if missing else []) + \
+               ([f"unexpected {unexpected[:3]}"] if unexpected else []) + resized[:3]
+    return "; ".join(problems)
+
+
+# What a checkpoint must hold to give a model, and what `Trainer.resume` needs besides.
+MODEL_KEYS = ("model", "config")
+RESUME_KEYS = ("era", "step", "ages", "kept_iou", "existence_rate", "history", "rng_torch",
+               "rng_batches")
+
+
 def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig, dict]:
-    """(model with the last kept era's weights, its config, the whole checkpoint dict)."""
+    """(model with the last kept era's weights, its config, the whole checkpoint dict).
+    A missing file raises FileNotFoundError; anything else wrong with it a one-line ValueError."""
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
-        cfg = TrainConfig(**{**ckpt["config"], "device": device})
-        model = build_model(cfg).to(device)
-        model.load_state_dict(ckpt["model"])
-    except Exception as e:  # a truncated file, another project's file, another configuration
-        raise ValueError(f"{path} is not a readable DAE-Net checkpoint of this project: {e}") from e
+    except Exception as e:  # truncated, empty, or not written by torch.save at all
+        raise ValueError(f"{path} is not a readable DAE-Net checkpoint (truncated, or not written "
+                         f"by trainer.py): {_first_line(e)}") from e
+    missing = [k for k in MODEL_KEYS if not isinstance(ckpt, dict) or not isinstance(ckpt.get(k), dict)]
+    if missing:
+        raise ValueError(f"{path} is not a readable DAE-Net checkpoint: it holds no {missing}")
+    unknown = sorted(set(ckpt["config"]) - {f.name for f in fields(TrainConfig)})
+    if unknown:
+        raise ValueError(f"{path}: its config has fields this trainer.py does not know: {unknown}")
+    cfg = TrainConfig(**{**ckpt["config"], "device": device})
+    model = build_model(cfg).to(device)
+    problem = state_mismatch(model.state_dict(), ckpt["model"])
+    if problem:
+        raise ValueError(f"{path}: its weights do not fit its own config (--branches {cfg.branches}, "
+                         f"--hidden {cfg.hidden}, --encoder-width {cfg.encoder_width}, "
+                         f"--voxel-resolution {cfg.voxel_resolution}): {problem}")
+    model.load_state_dict(ckpt["model"])
+    if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
+        raise ValueError(f"{path}: its weights are not all finite (NaN or inf)")
     return model, cfg, ckpt
 
 
+# The fields that make a run: its network and its data. A resumed run must agree on them;
+# the others (lr, gamma, eras, minutes, ...) may change from one session to the next.
+MODEL_FIELDS = ("branches", "hidden", "encoder_width", "deform", "voxel_resolution")
+DATA_FIELDS = ("sample_resolution", "transductive")
+TOY_FIELDS = ("category", "data_seed", "n_train", "n_test")  # only when training on toy shapes
+FILE_FIELDS = ("data", "test_data")  # compared by file name, so a moved folder still resumes
+
+
+def config_differences(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
+    """'--branches 8 in the checkpoint, 4 now' for every run-making field that differs."""
+    names = MODEL_FIELDS + DATA_FIELDS + (FILE_FIELDS if cfg.data or saved.data else TOY_FIELDS)
+    value = lambda c, n: os.path.basename(getattr(c, n)) if n in FILE_FIELDS else getattr(c, n)
+    return [f"{option(n)} {value(saved, n)!r} in the checkpoint, {value(cfg, n)!r} now"
+            for n in names if value(saved, n) != value(cfg, n)]
+
+
+def load_resumable(path: str, cfg: TrainConfig) -> tuple[DAENet, dict]:
+    """(model, checkpoint) of the run at `path` if `cfg` may continue it; else a ValueError
+    that names every run-making setting that differs."""
+    model, saved, ckpt = load_checkpoint(path, cfg.device)
+    differences = config_differences(saved, cfg)
+    if differences:
+        raise ValueError(f"{path} is a run with other settings: {'; '.join(differences)}. Resume "
+                         "with the checkpoint's options, or give another --out to start afresh")
+    missing = [k for k in RESUME_KEYS if k not in ckpt]
+    if missing:
+        raise ValueError(f"{path} cannot be resumed: it holds no {missing}")
+    return model, ckpt
+
+
 # ----------------------------------------------------------------------------- training
+class Interrupted(KeyboardInterrupt):
+    """Training stopped at a safe point (between two steps) after a Ctrl-C."""
+
+
 class Trainer:
     """Owns one run: the model, the eras and the run folder."""
 
@@ -224,7 +376,12 @@ class Trainer:
         cfg.validate()
         self.cfg, self.train_set, self.test_set = cfg, train, test
         self.dir = cfg.run_dir()
-        os.makedirs(self.dir, exist_ok=True)
+        prepare_run_dir(self.dir)
+        remove_stale_temporaries(self.dir)
+        R = cfg.voxel_resolution
+        check_shape_set(train, f"training data ({cfg.data_name()})", R)
+        if test is not None:
+            check_shape_set(test, f"test data ({cfg.test_data or cfg.data_name()})", R)
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg).to(cfg.device)
         self.gen = torch.Generator().manual_seed(cfg.seed)  # batch order
@@ -235,23 +392,32 @@ class Trainer:
         self.kept_iou: float | None = None
         self.existence_rate = torch.zeros(cfg.branches)
         self.kept_state = None
+        self.stop_requested = False  # set by Ctrl-C (stop_on_ctrl_c): stop before the next step
 
     # --- checkpoint of the last kept era, plus what is needed to continue exactly
     def state(self) -> dict:
+        on_gpu = self.cfg.device.startswith("cuda")
         return {"model": self.kept_state, "config": asdict(self.cfg), "era": self.era,
                 "step": self.step, "ages": self.ages, "kept_iou": self.kept_iou,
                 "existence_rate": self.existence_rate, "history": self.history,
-                "rng_torch": torch.get_rng_state(), "rng_batches": self.gen.get_state()}
+                "rng_torch": torch.get_rng_state(), "rng_batches": self.gen.get_state(),
+                # revive draws on the model's device: on a GPU from the CUDA generator
+                "rng_cuda": torch.cuda.get_rng_state_all() if on_gpu else None}
 
     def resume(self, path: str) -> None:
-        model, _, ckpt = load_checkpoint(path, self.cfg.device)
+        """Continue the run saved at `path` where its last finished era left it: the same
+        weights, ages, history and random streams, so the run ends as an uninterrupted one would."""
+        model, ckpt = load_resumable(path, self.cfg)
         self.model.load_state_dict(model.state_dict())
         self.kept_state = {k: v.clone() for k, v in self.model.state_dict().items()}
         self.era, self.step, self.ages = ckpt["era"], ckpt["step"], list(ckpt["ages"])
-        self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"]
+        self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"].cpu()
         self.history = ckpt["history"]
-        torch.set_rng_state(ckpt["rng_torch"])
-        self.gen.set_state(ckpt["rng_batches"])
+        # RNG states must be CPU byte tensors, whatever map_location did to them
+        torch.set_rng_state(ckpt["rng_torch"].cpu())
+        self.gen.set_state(ckpt["rng_batches"].cpu())
+        if ckpt.get("rng_cuda") is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([s.cpu() for s in ckpt["rng_cuda"]])
 
     def run_era(self) -> dict:
         cfg, model = self.cfg, self.model
@@ -268,6 +434,8 @@ class Trainer:
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)  # a fresh Adam per era (release)
         sums = {"loss": 0.0, "recon_sum": 0.0, "recon_max": 0.0, "deform": 0.0, "sparse": 0.0}
         for k in range(cfg.iters_per_era):
+            if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
+                raise Interrupted(f"stopped by Ctrl-C before step {k + 1} of era {self.era + 1}")
             V, p, target = sample_batch(*self.tensors, cfg.batch_size, cfg.points_per_shape, self.gen)
             out = model(V, p)
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0
@@ -276,17 +444,22 @@ class Trainer:
                 alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp,
                 deform_weight=out.template_occupancy if cfg.mask_offsets else None,
                 regulariser_scale=scale)
+            loss_value = loss.item()  # one sync per step, needed for the era's mean anyway
+            if not math.isfinite(loss_value):
+                raise FloatingPointError(self._not_finite_message(k, loss_value, terms))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             self.step += 1
-            for name, value in [("loss", loss.item()), *terms.items()]:
+            for name, value in [("loss", loss_value), *terms.items()]:
                 sums[name] += value
             if cfg.log_every and self.step % cfg.log_every == 0:
-                print(f"  step {self.step}: loss {loss.item():.5f}", flush=True)
+                print(f"  step {self.step}: loss {loss_value:.5f}", flush=True)
         losses = {name: value / cfg.iters_per_era for name, value in sums.items()}
-        if not all(map(_finite, losses.values())):
-            raise FloatingPointError(f"era {self.era}: a loss is not finite: {losses}")
+        broken = [name for name, v in model.state_dict().items() if not torch.isfinite(v).all()]
+        if broken:  # the last step's update overflowed: never keep (or save) such weights
+            raise FloatingPointError(f"era {self.era + 1}: after its last step the weights "
+                                     f"{broken[:3]} are not finite; {self._kept_note()}")
         # Era end: score the reconstruction, keep or revert.
         iou, rate = measure(model, *self.tensors, cfg.iou_points_per_shape)
         kept = keep_era(iou, self.kept_iou, cfg.keep_tolerance) or not cfg.revive
@@ -305,9 +478,26 @@ class Trainer:
         self.era += 1
         return record
 
+    def _kept_note(self) -> str:
+        saved = f"of era {self.era} is left as it was" if self.era else "was not written (no era finished)"
+        return f"the checkpoint {saved}; try a smaller --lr"
+
+    def _not_finite_message(self, k: int, loss_value: float, terms: dict) -> str:
+        """Which era, step and term of Eq. 6 went NaN or inf."""
+        bad = {name: v for name, v in terms.items() if not math.isfinite(v)}
+        weights = f"gamma {self.cfg.gamma}, beta {self.cfg.beta}"
+        culprit = f"the term(s) {bad}" if bad else f"the weighted sum ({weights}) of {terms}"
+        return (f"era {self.era + 1}, step {k + 1} of {self.cfg.iters_per_era}: the loss is "
+                f"{loss_value}, from {culprit}; {self._kept_note()}")
+
     def fit(self) -> None:
+        """Run eras until cfg.eras (or the time budget), saving the run after each one. Raises
+        Interrupted if `stop_requested` is set, FloatingPointError on a NaN or inf; either way
+        the checkpoint on disk is that of the last finished era."""
         cfg, start = self.cfg, time.time()
         write_json(asdict(cfg), os.path.join(self.dir, "config.json"))
+        if self.history:  # resumed: a kill between the two writes below may have left it behind
+            write_json(self.history, os.path.join(self.dir, "history.json"))
         first_era = self.era
         while self.era < cfg.eras:
             elapsed = time.time() - start
@@ -328,10 +518,30 @@ class Trainer:
                   f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']} | alive "
                   f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "
                   f"~{left / 60:.1f} min left", flush=True)
+            if self.stop_requested:  # Ctrl-C during the era's measure or save: it is whole, stop
+                raise Interrupted(f"stopped by Ctrl-C after era {self.era}")
 
 
-def _finite(x: float) -> bool:
-    return x == x and abs(x) != float("inf")
+@contextlib.contextmanager
+def stop_on_ctrl_c(trainer: Trainer):
+    """While active, Ctrl-C (SIGINT) asks `trainer` to stop before its next step, so no step is
+    cut in half and no checkpoint of half an era is written; a second Ctrl-C stops at once (the
+    checkpoint is still whole: it is only ever replaced atomically)."""
+    if threading.current_thread() is not threading.main_thread():  # only it receives signals
+        yield
+        return
+
+    def request_stop(signum, frame):
+        trainer.stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print("\nCtrl-C: stopping before the next step (Ctrl-C again to stop at once)",
+              file=sys.stderr, flush=True)
+
+    previous = signal.signal(signal.SIGINT, request_stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -395,28 +605,61 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     return cfg, a
 
 
-def main(argv=None) -> int:
-    cfg, args = parse_args(argv)
-    torch.set_flush_denormal(True)  # saturated sigmoids make denormal floats, slow on x86 CPUs
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    t0 = time.time()
+EXIT_BAD_INPUT = 2  # as argparse exits on a bad option
+EXIT_INTERRUPTED = 130  # 128 + SIGINT: the shell's status of a job stopped by Ctrl-C
+
+
+def start_run(cfg: TrainConfig, resume: bool) -> tuple[Trainer, ShapeSet, ShapeSet | None]:
+    """The run folder, the data and the trainer (resumed if asked): every mistake in the input
+    surfaces here, as a ValueError, FileNotFoundError or ImportError, before any step."""
+    prepare_run_dir(cfg.run_dir())  # before the data: making it can take minutes
+    ckpt_path = os.path.join(cfg.run_dir(), "checkpoint.pt")
+    if resume:  # likewise: a checkpoint of another run fails before the data is made
+        try:
+            load_resumable(ckpt_path, cfg)
+        except (FileNotFoundError, ValueError) as e:
+            raise ValueError(f"cannot resume: {e}") from e
     train, test = load_data(cfg)
     trainer = Trainer(cfg, train, test)
-    ckpt_path = os.path.join(trainer.dir, "checkpoint.pt")
-    if args.resume:
-        try:
-            trainer.resume(ckpt_path)
-        except (FileNotFoundError, ValueError) as e:
-            print(f"trainer.py: cannot resume: {e}", file=sys.stderr)
-            return 2
+    if resume:
+        trainer.resume(ckpt_path)
         print(f"resuming {ckpt_path} after era {trainer.era} (step {trainer.step})")
+    return trainer, train, test
+
+
+def fail(e: Exception) -> int:
+    """One line on stderr, no traceback: the error is in the input, not in the code."""
+    print(f"trainer.py: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
+    return EXIT_BAD_INPUT
+
+
+def interrupted_message(cfg: TrainConfig, argv: list[str]) -> str:
+    """What Ctrl-C leaves behind and the command that continues from it."""
+    path = os.path.join(cfg.run_dir(), "checkpoint.pt")
+    if not os.path.isfile(path):
+        return ("trainer.py: interrupted before the first era was saved; start again with:\n"
+                f"  python trainer.py {shlex.join(argv)}")
+    again = argv if "--resume" in argv else [*argv, "--resume"]
+    return (f"trainer.py: interrupted; {path} keeps the last finished era. Continue with:\n"
+            f"  python trainer.py {shlex.join(again)}")
+
+
+def run(cfg: TrainConfig, resume: bool) -> int:
+    t0 = time.time()
+    try:
+        trainer, train, test = start_run(cfg, resume)
+    except (FileNotFoundError, ValueError, ImportError) as e:
+        return fail(e)
     protocol = "transductive" if cfg.transductive else "held-out"
     n_test = f"{len(test)} test shapes ({protocol})" if test is not None else "no test file"
     print(f"DAE-Net on {cfg.data_name()}: {len(train)} training shapes, {n_test}, "
           f"N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device}, "
           f"data ready in {time.time() - t0:.1f} s", flush=True)
-    trainer.fit()
+    try:
+        with stop_on_ctrl_c(trainer):
+            trainer.fit()
+    except (FloatingPointError, OSError) as e:  # a NaN, a full disk: the last checkpoint stays
+        return fail(e)
     from evaluate import report  # late import: evaluate.py imports this file
     report(trainer.model, test, protocol, os.path.join(trainer.dir, "metrics.json"))
     if cfg.figures and test is not None:
@@ -428,6 +671,18 @@ def main(argv=None) -> int:
     print(f"run folder: {trainer.dir} ({time.time() - t0:.0f} s in all)")
     return 0
 
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cfg, args = parse_args(argv)
+    torch.set_flush_denormal(True)  # saturated sigmoids make denormal floats, slow on x86 CPUs
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return run(cfg, args.resume)
+    except KeyboardInterrupt:  # Ctrl-C anywhere: at a safe point in training, or at once outside it
+        print(interrupted_message(cfg, argv), file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
 
 if __name__ == "__main__":
     sys.exit(main())
