@@ -12,7 +12,7 @@ the clustering of Sec. 4.3 (`cluster_shapes`: threshold the existence scores P_i
 equal binary vectors). The spatial baseline that every mIoU is read next to is in
 `baseline.py`.
 
-Fed by: the labelled surface points of a `ShapeSet` (`toy_data.py`: attributes
+Fed by: the labelled surface points of a `ShapeSet` (`shapes.py`: attributes
 `surface_points`, `surface_labels`, `part_names`) and, for a trained model, the branch of
 each point and the existence P_i (the lower half of this file, written with the model).
 Consumed by: the training script and the CLI that report mIoU and clusters.
@@ -450,7 +450,8 @@ def print_report(result: dict, baseline: float | None = None) -> None:
 def report(model, test, protocol: str, json_path: str | None = None) -> dict:
     """Score `model` on `test`, print it and write it as JSON. Without labelled points (e.g. a
     user's own shapes) only the reconstruction IoU of O_max > 0.5 is reported."""
-    from trainer import measure, write_json  # late import: trainer.py imports this file
+    from checkpoints import write_json  # late imports: the metric half above is numpy only
+    from trainer import measure  # and trainer.py imports this file
 
     if test is None:
         print("no test shapes given: nothing to score (see --test-data)")
@@ -487,8 +488,9 @@ def main(argv=None) -> int:
 
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: no CUDA device is available here")
-    from toy_data import check_shape_set
-    from trainer import load_checkpoint, load_data  # late import: trainer.py imports this file
+    from checkpoints import load_checkpoint
+    from shapes import check_shape_set
+    from trainer import load_data  # late import: trainer.py imports this file
 
     try:
         model, cfg, ckpt = load_checkpoint(args.checkpoint, args.device)

@@ -44,7 +44,7 @@ PART_COLOURS = np.array(matplotlib.colormaps["Set2"].colors)  # (8, 3)
 
 OCCUPIED = 0.5  # inside where an occupancy exceeds 0.5 (trainer.OCCUPIED, Sec. 3.3's IoU)
 
-WORLD_HALF = 0.5  # shapes live in [-0.5, 0.5]^3 (toy_data.py, BAE-Net's normalisation)
+WORLD_HALF = 0.5  # shapes live in [-0.5, 0.5]^3 (shapes.py, BAE-Net's normalisation)
 # Reconstructions are marched on a 32^3 grid over the world cube: twice the 16^3 voxels a
 # CPU run trains on, and 8 shapes of it mesh and render in a few seconds.
 GRID_RESOLUTION = 32

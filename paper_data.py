@@ -11,7 +11,7 @@ DAE-Net is trained and scored on the data BAE-Net released (OFFICIAL_NOTES.md, "
   `X Y Z nx ny nz label`, in a frame where the voxel-frame point is (Z, Y, -X). They are
   used only to score the co-segmentation (mIoU, Section 4.1).
 
-`load_hdf5_set` turns such a file into the same `toy_data.ShapeSet` the toy shapes use, so
+`load_hdf5_set` turns such a file into the same `shapes.ShapeSet` the toy shapes use, so
 `trainer.py` and `evaluate.py` need not know which data they got. The other half of this
 file goes the other way: `read_binvox` + `fill_solid` rebuild BAE-Net's voxels from the
 64^3 `.binvox` surface voxelisations, `write_hdf5_set` samples query points as the toy data
@@ -36,8 +36,8 @@ import time
 import numpy as np
 import torch
 
-from toy_data import (CATEGORIES, RESOLUTIONS, SPLITS, ShapeSet, cell_centres, make_toy_set,
-                      max_pool_grid, sample_query_cells)
+from shapes import RESOLUTIONS, ShapeSet, cell_centres, max_pool_grid
+from toy_data import CATEGORIES, SPLITS, make_toy_set, sample_query_cells
 
 FILE_RESOLUTION = 64  # BAE-Net's `voxels` are 64^3; coarser grids are max-pooled from them
 # Query points per shape in BAE-Net's files: all 16^3 cells, then 8,192 and 32,768 cells

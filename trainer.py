@@ -9,9 +9,10 @@ minima" and 3.4 "Training details"), and the project's main job.
      is better than the previous one, we keep the current network weights; otherwise we load
      the network weights of the previous era."
 
-Fed by: `toy_data.py` (or `paper_data.py`) -> `branches.DAENet` -> `losses.total_loss`.
-Feeds: `evaluate.py` (the test mIoU printed at the end) and the run folder
-(`checkpoint.pt`, `history.json`, `config.json`).
+Fed by: `toy_data.py` (or `paper_data.py`), checked by `shapes.check_shape_set` ->
+`branches.DAENet` -> `losses.total_loss`.
+Feeds: `evaluate.py` (the test mIoU printed at the end) and the run folder through
+`checkpoints.py` (`checkpoint.pt`, `history.json`, `config.json`; also read back by `--resume`).
 
 `python trainer.py` trains on the default toy category and prints the test mIoU. Bad input
 (options, data, a checkpoint of another run) stops it before the first step with one line
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import os
 import shlex
@@ -36,8 +36,11 @@ from dataclasses import asdict, dataclass, field, fields
 import torch
 
 from branches import DAENet
+from checkpoints import (load_resumable, prepare_run_dir, remove_stale_temporaries, save_atomically,
+                         write_json)
 from losses import ALPHA, BETA, era_warmup_weight, total_loss
-from toy_data import CATEGORIES, DEFAULT_CATEGORY, ShapeSet, check_shape_set, make_toy_set
+from shapes import ShapeSet, check_shape_set
+from toy_data import CATEGORIES, DEFAULT_CATEGORY, make_toy_set
 
 OCCUPIED = 0.5  # a point is reconstructed as inside when O_max(p) > 0.5 (IoU, Section 3.3)
 
@@ -139,6 +142,10 @@ class TrainConfig:
         return self.data if self.data else f"toy '{self.category}'"
 
 
+def build_model(cfg: TrainConfig) -> DAENet:
+    return DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
+
+
 # ----------------------------------------------------------------------------- data
 def load_data(cfg: TrainConfig) -> tuple[ShapeSet, ShapeSet | None]:
     """(training shapes, labelled test shapes): the toy category's splits, or the paper's
@@ -207,161 +214,6 @@ def keep_era(iou: float, kept_iou: float | None, tolerance: float) -> bool:
     """Keep the era's weights if its reconstruction error is not worse than the kept one's
     (up to `tolerance`, see TrainConfig.keep_tolerance)."""
     return kept_iou is None or (1.0 - iou) < tolerance * (1.0 - kept_iou)
-
-
-# ----------------------------------------------------------------------------- checkpoints
-def _write_atomically(path: str, write, mode: str) -> None:
-    """Write to a temporary file in the same folder, flush it to the disk, then rename it over
-    `path`: a reader, or a run killed at any moment, sees the old file or the new one, never
-    half of one. A killed run's stale `*.tmp<pid>` file is never read, only overwritten."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with open(tmp, mode) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:  # a full disk, Ctrl-C: leave no temporary file behind
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def save_atomically(obj, path: str) -> None:
-    _write_atomically(path, lambda f: torch.save(obj, f), "wb")
-
-
-def write_json(obj, path: str) -> None:
-    _write_atomically(path, lambda f: json.dump(obj, f, indent=1), "w")
-
-
-def prepare_run_dir(path: str) -> None:
-    """Create the run folder and write a probe file in it: an unwritable --out fails now, with
-    its name, not after the first era's work."""
-    probe = os.path.join(path, f".write-probe{os.getpid()}")
-    try:
-        os.makedirs(path, exist_ok=True)
-        with open(probe, "w") as f:
-            f.write("probe")
-        os.remove(probe)
-    except OSError as e:
-        raise ValueError(f"cannot write to the run folder {path!r} ({e.strerror or e}); "
-                         "choose another --out") from e
-
-
-RUN_FILES = ("checkpoint.pt", "history.json", "config.json", "metrics.json")
-
-
-def remove_stale_temporaries(folder: str) -> list[str]:
-    """Delete the `<run file>.tmp<pid>` files that killed runs left in `folder` (a paper-size one
-    is as big as a checkpoint); those of a live process stay. POSIX only. Returns the names."""
-    if os.name != "posix":  # os.kill(pid, 0) only asks "is it alive?" on POSIX
-        return []
-    stale = []
-    for name in os.listdir(folder):
-        stem, _, pid = name.rpartition(".tmp")
-        if stem in RUN_FILES and pid.isdigit() and not _alive(int(pid)):
-            os.remove(os.path.join(folder, name))
-            stale.append(name)
-    return stale
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, someone else's
-        return True
-    return True
-
-
-def build_model(cfg: TrainConfig) -> DAENet:
-    return DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
-
-
-def _first_line(e: Exception) -> str:
-    text = str(e).strip()
-    return f"{type(e).__name__}: {text.splitlines()[0] if text else ''}"
-
-
-def state_mismatch(expected: dict, got) -> str:
-    """Why the weights `got` do not fit a model with the state dict `expected` ('' if they do)."""
-    if not isinstance(got, dict):
-        return f"the weights are a {type(got).__name__}, not a state dict"
-    missing = [k for k in expected if k not in got]
-    unexpected = [k for k in got if k not in expected]
-    shape = lambda x: tuple(x.shape) if torch.is_tensor(x) else type(x).__name__
-    resized = [f"{k} is {shape(got[k])}, not {shape(v)}" for k, v in expected.items()
-               if k in got and shape(got[k]) != shape(v)]
-    problems = ([f"missing {missing[:3]}"] if missing else []) + \
-               ([f"unexpected {unexpected[:3]}"] if unexpected else []) + resized[:3]
-    return "; ".join(problems)
-
-
-# What a checkpoint must hold to give a model, and what `Trainer.resume` needs besides.
-MODEL_KEYS = ("model", "config")
-RESUME_KEYS = ("era", "step", "ages", "kept_iou", "existence_rate", "history", "rng_torch",
-               "rng_batches")
-
-
-def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig, dict]:
-    """(model with the last kept era's weights, its config, the whole checkpoint dict).
-    A missing file raises FileNotFoundError; anything else wrong with it a one-line ValueError."""
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
-    except Exception as e:  # truncated, empty, or not written by torch.save at all
-        raise ValueError(f"{path} is not a readable DAE-Net checkpoint (truncated, or not written "
-                         f"by trainer.py): {_first_line(e)}") from e
-    missing = [k for k in MODEL_KEYS if not isinstance(ckpt, dict) or not isinstance(ckpt.get(k), dict)]
-    if missing:
-        raise ValueError(f"{path} is not a readable DAE-Net checkpoint: it holds no {missing}")
-    unknown = sorted(set(ckpt["config"]) - {f.name for f in fields(TrainConfig)})
-    if unknown:
-        raise ValueError(f"{path}: its config has fields this trainer.py does not know: {unknown}")
-    cfg = TrainConfig(**{**ckpt["config"], "device": device})
-    model = build_model(cfg).to(device)
-    problem = state_mismatch(model.state_dict(), ckpt["model"])
-    if problem:
-        raise ValueError(f"{path}: its weights do not fit its own config (--branches {cfg.branches}, "
-                         f"--hidden {cfg.hidden}, --encoder-width {cfg.encoder_width}, "
-                         f"--voxel-resolution {cfg.voxel_resolution}): {problem}")
-    model.load_state_dict(ckpt["model"])
-    if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
-        raise ValueError(f"{path}: its weights are not all finite (NaN or inf)")
-    return model, cfg, ckpt
-
-
-# The fields that make a run: its network and its data. A resumed run must agree on them;
-# the others (lr, gamma, eras, minutes, ...) may change from one session to the next.
-MODEL_FIELDS = ("branches", "hidden", "encoder_width", "deform", "voxel_resolution")
-DATA_FIELDS = ("sample_resolution", "transductive")
-TOY_FIELDS = ("category", "data_seed", "n_train", "n_test")  # only when training on toy shapes
-FILE_FIELDS = ("data", "test_data")  # compared by file name, so a moved folder still resumes
-
-
-def config_differences(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
-    """'--branches 8 in the checkpoint, 4 now' for every run-making field that differs."""
-    names = MODEL_FIELDS + DATA_FIELDS + (FILE_FIELDS if cfg.data or saved.data else TOY_FIELDS)
-    value = lambda c, n: os.path.basename(getattr(c, n)) if n in FILE_FIELDS else getattr(c, n)
-    return [f"{option(n)} {value(saved, n)!r} in the checkpoint, {value(cfg, n)!r} now"
-            for n in names if value(saved, n) != value(cfg, n)]
-
-
-def load_resumable(path: str, cfg: TrainConfig) -> tuple[DAENet, dict]:
-    """(model, checkpoint) of the run at `path` if `cfg` may continue it; else a ValueError
-    that names every run-making setting that differs."""
-    model, saved, ckpt = load_checkpoint(path, cfg.device)
-    differences = config_differences(saved, cfg)
-    if differences:
-        raise ValueError(f"{path} is a run with other settings: {'; '.join(differences)}. Resume "
-                         "with the checkpoint's options, or give another --out to start afresh")
-    missing = [k for k in RESUME_KEYS if k not in ckpt]
-    if missing:
-        raise ValueError(f"{path} cannot be resumed: it holds no {missing}")
-    return model, ckpt
 
 
 # ----------------------------------------------------------------------------- training

@@ -21,7 +21,7 @@ colour across shapes means one corresponded part.
 
 Fed by: `meshes.py` (grids, marching-cubes surfaces, existence rates, palettes, PLY),
 `branches.DAENet` (G_i), `evaluate.segment` / `evaluate.cluster_shapes`, a
-`toy_data.ShapeSet` and `trainer.py`'s history. Consumed by: `trainer.py` (end of a run) and
+`shapes.ShapeSet` and `trainer.py`'s history. Consumed by: `trainer.py` (end of a run) and
 `evaluate.py --figures`, through `draw_all`.
 
 Coordinates: world points p in [-0.5, 0.5]^3, columns x, y, z, with y UP; grids are indexed

@@ -13,7 +13,8 @@ import pytest
 import torch
 
 import paper_data
-from toy_data import make_toy_set, max_pool_grid
+from shapes import max_pool_grid
+from toy_data import make_toy_set
 
 h5py = pytest.importorskip("h5py")
 

@@ -14,11 +14,14 @@ import numpy as np
 import pytest
 import torch
 
+import checkpoints
 import evaluate
 import trainer
+from checkpoints import load_checkpoint
 from evaluate import evaluate_model
-from toy_data import check_shape_set, make_toy_set
-from trainer import TrainConfig, Trainer, load_checkpoint
+from shapes import check_shape_set
+from toy_data import make_toy_set
+from trainer import TrainConfig, Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(branches=4, hidden=8, encoder_width=2, iters_per_era=2, eras=2, batch_size=4,
@@ -399,11 +402,11 @@ def test_while_the_run_is_saved_the_old_files_stay_whole(run_dir, tmp_path, data
                     else load_checkpoint(str(tmp_path / "checkpoint.pt"))[2]["era"])
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(trainer.json, "dump", lambda obj, f, **kw: killed_while_writing("json", f))
+    monkeypatch.setattr(checkpoints.json, "dump", lambda obj, f, **kw: killed_while_writing("json", f))
     with pytest.raises(KeyboardInterrupt):
         t.fit()  # cut short while writing config.json
     monkeypatch.undo()
-    monkeypatch.setattr(trainer.torch, "save", lambda obj, f: killed_while_writing("pt", f))
+    monkeypatch.setattr(checkpoints.torch, "save", lambda obj, f: killed_while_writing("pt", f))
     with pytest.raises(KeyboardInterrupt):
         t.fit()  # cut short while writing the checkpoint of era 3
     assert seen == [4, 2]

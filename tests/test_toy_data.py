@@ -4,8 +4,8 @@ import pytest
 import torch
 
 import toy_data
-from toy_data import (CATEGORIES, box, cell_centres, cylinder, ellipsoid, frustum, make_toy_set,
-                      max_pool_grid)
+from shapes import cell_centres, max_pool_grid
+from toy_data import CATEGORIES, box, cylinder, ellipsoid, frustum, make_toy_set
 
 SMALL = dict(n_shapes=4, n_points=512, n_surface=256)  # a few shapes: each call ~50 ms
 

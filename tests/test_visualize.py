@@ -133,7 +133,7 @@ def test_draw_all_writes_every_file(tmp_path, shapes, make):
 
 
 def test_unlabelled_shapes_get_their_surface_voxels_as_points():
-    from toy_data import ShapeSet
+    from shapes import ShapeSet
     voxels = torch.zeros(1, 16, 16, 16)
     voxels[0, 4:8, 4:8, 4:8] = 1  # a solid 4^3 cube: 4^3 - 2^3 = 56 surface cells
     shapes = ShapeSet(voxels=voxels, points=torch.zeros(1, 1, 3), values=torch.zeros(1, 1),
