@@ -377,10 +377,33 @@ def cluster_purity(groups: list[ShapeGroup], structures) -> dict:
 LABEL_BATCH = 16
 
 
-def segment(model, shapes, batch_size: int = LABEL_BATCH) -> tuple[list, np.ndarray]:
+# NOTE(official code): the release has an optional post-processing step: a point whose best
+# O_i(p) is at most 0.4 (the network is unsure there, typically a poorly reconstructed thin
+# spot) takes the branch of the nearest point above 0.4. Off unless asked for
+# (`unsure_below`); `report` prints the score with and without it.
+RELEASE_UNSURE_BELOW = 0.4
+
+
+def reassign_unsure_points(branch: np.ndarray, best: np.ndarray, points: np.ndarray,
+                           unsure_below: float) -> np.ndarray:
+    """The release's post-processing for one shape: (Q,) branches, (Q,) best O_i, (Q, 3)."""
+    unsure = best <= unsure_below
+    if not unsure.any() or unsure.all():
+        return branch
+    sure_points, sure_branch = points[~unsure], branch[~unsure]
+    branch = branch.copy()
+    # brute-force nearest neighbours (the release uses a KD-tree; a few thousand points fit)
+    distance = (points[unsure, None, :] - sure_points[None, :, :]) ** 2  # (U, Q_sure, 3)
+    branch[unsure] = sure_branch[distance.sum(-1).argmin(1)]
+    return branch
+
+
+def segment(model, shapes, batch_size: int = LABEL_BATCH,
+            unsure_below: float | None = None) -> tuple[list, np.ndarray]:
     """Branch of every labelled surface point and the existence P_i of every shape.
 
-    label(p) = argmax_i O_i(p) (Sec. 4.1). Returns (list of (Q_s,) int arrays, (S, N) array).
+    label(p) = argmax_i O_i(p) (Sec. 4.1), then, with `unsure_below`, the release's
+    post-processing (`reassign_unsure_points`). Returns (list of (Q_s,) int arrays, (S, N)).
     Shapes with different point counts are padded within a batch; padding is dropped after.
     """
     import torch  # the metric half above is numpy only
@@ -399,20 +422,26 @@ def segment(model, shapes, batch_size: int = LABEL_BATCH) -> tuple[list, np.ndar
                 padded[k, :len(p)] = p
             voxels = shapes.voxels[start:start + batch_size].to(device)
             out = model(voxels, torch.from_numpy(padded).to(device))
-            best = out.part_occupancy.argmax(dim=1).cpu().numpy()  # argmax_i O_i(p), (b, Q)
-            branches += [best[k, :len(p)] for k, p in enumerate(pts)]
+            best, branch = out.part_occupancy.max(dim=1)  # max_i and argmax_i O_i(p), (b, Q)
+            best, branch = best.cpu().numpy(), branch.cpu().numpy()
+            for k, p in enumerate(pts):
+                b = branch[k, :len(p)]
+                if unsure_below is not None:
+                    b = reassign_unsure_points(b, best[k, :len(p)], np.asarray(p), unsure_below)
+                branches.append(b)
             existence.append(out.existence.cpu().numpy())
     model.train()
     return branches, np.concatenate(existence)
 
 
-def evaluate_model(model, shapes, protocol: str = "held-out") -> dict:
+def evaluate_model(model, shapes, protocol: str = "held-out",
+                   unsure_below: float | None = None) -> dict:
     """Sec. 4.1's score of a trained model on labelled shapes, and Sec. 4.3's clusters.
 
     `protocol` says which shapes these are to the model: "held-out" (never seen in
     training) or "transductive" (trained on without labels, the paper's protocol).
     """
-    branch_of_point, existence = segment(model, shapes)
+    branch_of_point, existence = segment(model, shapes, unsure_below=unsure_below)
     n_parts = len(shapes.part_names)
     mapping, method = assign_labels_with_method(branch_of_point, shapes.surface_labels,
                                                 model.n_branches, n_parts)
@@ -460,6 +489,12 @@ def report(model, test, protocol: str, json_path: str | None = None) -> dict:
     if test.surface_points is not None:
         result = evaluate_model(model, test, protocol)
         print_report(result)
+        post = evaluate_model(model, test, protocol, unsure_below=RELEASE_UNSURE_BELOW)
+        result["postprocessed"] = {"miou": post["miou"], "per_part_iou": post["per_part_iou"],
+                                   "mapping": post["mapping"], "unsure_below": RELEASE_UNSURE_BELOW}
+        print(f"  with the release's post-processing (points with max_i O_i <= "
+              f"{RELEASE_UNSURE_BELOW} take their nearest sure neighbour's branch): "
+              f"mIoU {post['miou']:.4f}")
     else:
         result = {"n_shapes": len(test), "protocol": protocol}
         print(f"no labelled points in the test data: reconstruction only ({len(test)} shapes)")

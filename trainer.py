@@ -97,6 +97,10 @@ class TrainConfig:
     log_every: int = 0  # also print a progress line every this many steps (0 = once per era)
     threads: int = 0  # CPU threads for torch; 0 = torch's default (all cores)
     figures: bool = True  # draw the figures (visualize.py) into the run folder at the end
+    # After each era, also score the kept weights on the labelled test shapes (history's
+    # `test_miou`, for the curves and bench.py's quality clock). It never steers training:
+    # keep/revert uses the training reconstruction only. About a second per era.
+    track_test_miou: bool = True
 
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
@@ -351,6 +355,8 @@ class Trainer:
         if self.history:  # resumed: a kill between the two writes below may have left it behind
             write_json(self.history, os.path.join(self.dir, "history.json"))
         first_era = self.era
+        resumed_seconds = self.history[-1].get("elapsed_s", 0.0) if self.history else 0.0
+        protocol = "transductive" if cfg.transductive else "held-out"
         while self.era < cfg.eras:
             elapsed = time.time() - start
             done = self.era - first_era
@@ -360,6 +366,11 @@ class Trainer:
                       f"{cfg.minutes:g}-minute budget", flush=True)
                 break
             r = self.run_era()
+            r["elapsed_s"] = time.time() - start + resumed_seconds
+            if cfg.track_test_miou and self.test_set is not None \
+                    and self.test_set.surface_points is not None:
+                from evaluate import evaluate_model  # late import: evaluate.py imports this file
+                r["test_miou"] = evaluate_model(self.model, self.test_set)["miou"]
             save_atomically(self.state(), os.path.join(self.dir, "checkpoint.pt"))
             write_json(self.history, os.path.join(self.dir, "history.json"))
             elapsed = time.time() - start
@@ -367,7 +378,9 @@ class Trainer:
             L = r["losses"]
             print(f"era {r['era'] + 1}/{cfg.eras} step {r['step']} | loss {L['loss']:.4f} "
                   f"sum {L['recon_sum']:.4f} max {L['recon_max']:.4f} deform {L['deform']:.5f} "
-                  f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']} | alive "
+                  f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']}"
+                  + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
+                  + f" | alive "
                   f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "
                   f"~{left / 60:.1f} min left", flush=True)
             if self.stop_requested:  # Ctrl-C during the era's measure or save: it is whole, stop

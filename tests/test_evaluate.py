@@ -278,3 +278,14 @@ def test_segment_labels_points_by_the_argmax_branch_and_scores_them():
     assert result["protocol"] == "held-out" and result["n_shapes"] == 3
     # existence (1, 1, 0, 0) for every shape: one cluster of 3
     assert [c["size"] for c in result["clusters"]] == [3]
+
+
+def test_unsure_points_take_the_branch_of_their_nearest_sure_neighbour():
+    points = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.5, 0, 0], [0.45, 0, 0]])
+    branch = np.array([1, 2, 3, 0])
+    best = np.array([0.9, 0.3, 0.8, 0.1])  # points 1 and 3 are unsure (<= 0.4)
+    # point 1 is nearest to point 0 (branch 1), point 3 nearest to point 2 (branch 3)
+    assert ev.reassign_unsure_points(branch, best, points, 0.4).tolist() == [1, 1, 3, 3]
+    assert ev.reassign_unsure_points(branch, best, points, 0.05).tolist() == [1, 2, 3, 0]
+    all_unsure = ev.reassign_unsure_points(branch, np.zeros(4), points, 0.4)
+    assert all_unsure.tolist() == [1, 2, 3, 0]  # nobody to copy from: left alone
