@@ -7,7 +7,9 @@ baseline of `baseline.py` on the same test shapes, and writes it as JSON.
 
     python sweep.py --categories chair table lamp --seeds 0 1 2 --json sweep.json
 
-Extra options after `--` go to every trainer run unchanged, e.g. `-- --minutes 5`.
+Extra options after `--` go to every trainer run unchanged, e.g. `-- --minutes 5`. A run
+folder that already holds `metrics.json` is read, not trained again, so an interrupted
+sweep continues where it stopped.
 """
 from __future__ import annotations
 
@@ -24,19 +26,49 @@ from toy_data import CATEGORIES
 from trainer import TrainConfig, load_data
 
 
-def run_one(category: str, seed: int, out_root: str, extra: list[str]) -> dict:
+def start_one(category: str, seed: int, out_root: str, extra: list[str]):
+    """Start one trainer run (a child process); None if its run folder is already finished."""
     out = os.path.join(out_root, f"{category}-{seed}")
+    if os.path.isfile(os.path.join(out, "metrics.json")):  # finished earlier: reuse it
+        return None
     cmd = [sys.executable, "trainer.py", "--category", category, "--seed", str(seed), "--out", out,
            *extra]
-    t0 = time.time()
-    subprocess.run(cmd, check=True, cwd=os.path.dirname(os.path.abspath(__file__)))
+    log = open(os.path.join(out_root, f"{category}-{seed}.log"), "w")
+    return subprocess.Popen(cmd, cwd=os.path.dirname(os.path.abspath(__file__)), stdout=log,
+                            stderr=subprocess.STDOUT)
+
+
+def read_one(category: str, seed: int, out_root: str) -> dict:
+    out = os.path.join(out_root, f"{category}-{seed}")
     with open(os.path.join(out, "metrics.json")) as f:
         metrics = json.load(f)
     with open(os.path.join(out, "history.json")) as f:
         history = json.load(f)
-    return {"category": category, "seed": seed, "miou": metrics["miou"],
-            "protocol": metrics["protocol"], "minutes": (time.time() - t0) / 60,
+    post = metrics.get("postprocessed", {}).get("miou")
+    return {"category": category, "seed": seed, "miou": metrics["miou"], "miou_post": post,
+            "protocol": metrics["protocol"], "minutes": history[-1].get("elapsed_s", 0.0) / 60,
             "steps": history[-1]["step"], "eras": len(history)}
+
+
+def run_all(jobs: list[tuple[str, int]], out_root: str, extra: list[str], parallel: int) -> list:
+    """Run the (category, seed) jobs, `parallel` at a time, and read their results."""
+    os.makedirs(out_root, exist_ok=True)
+    pending, running = list(jobs), []
+    while pending or running:
+        while pending and len(running) < parallel:
+            job = pending.pop(0)
+            proc = start_one(*job, out_root, extra)
+            if proc is not None:
+                running.append((job, proc))
+                print(f"started {job[0]} seed {job[1]}", flush=True)
+        for job, proc in list(running):
+            if proc.poll() is not None:
+                running.remove((job, proc))
+                if proc.returncode != 0:
+                    raise RuntimeError(f"{job} failed; see {out_root}/{job[0]}-{job[1]}.log")
+                print(f"finished {job[0]} seed {job[1]}", flush=True)
+        time.sleep(1)
+    return [read_one(*job, out_root) for job in jobs]
 
 
 def baseline_of(category: str, n_branches: int) -> float:
@@ -49,14 +81,16 @@ def spread(values: list[float]) -> float:
 
 
 def table(runs: list[dict], baselines: dict[str, float]) -> str:
-    lines = ["| category | test mIoU, mean ± sd | per seed | spatial baseline | minutes per run |",
-             "|---|---|---|---|---|"]
+    lines = ["| category | test mIoU, mean ± sd | per seed | with the release's post-processing "
+             "| spatial baseline | minutes per run |", "|---|---|---|---|---|---|"]
     for cat, base in baselines.items():
         rows = [r for r in runs if r["category"] == cat]
         m = [r["miou"] for r in rows]
+        post = [r["miou_post"] for r in rows if r["miou_post"] is not None]
         minutes = statistics.mean(r["minutes"] for r in rows)
+        post_text = f"{statistics.mean(post):.3f} ± {spread(post):.3f}" if post else "-"
         lines.append(f"| {cat} | {statistics.mean(m):.3f} ± {spread(m):.3f} | "
-                     f"{', '.join(f'{v:.3f}' for v in m)} | {base:.3f} | {minutes:.1f} |")
+                     f"{', '.join(f'{v:.3f}' for v in m)} | {post_text} | {base:.3f} | {minutes:.1f} |")
     return "\n".join(lines)
 
 
@@ -69,11 +103,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--out", default=os.path.join("runs", "sweep"))
     ap.add_argument("--json", default=None)
+    ap.add_argument("--parallel", type=int, default=1,
+                    help="runs at a time (give each `-- --threads 1` when this is 2 on 2 cores)")
     args = ap.parse_args(argv)
     n_branches = TrainConfig.branches
     if "--branches" in extra:
         n_branches = int(extra[extra.index("--branches") + 1])
-    runs = [run_one(c, s, args.out, extra) for c in args.categories for s in args.seeds]
+    jobs = [(c, s) for c in args.categories for s in args.seeds]
+    runs = run_all(jobs, args.out, extra, args.parallel)
     baselines = {c: baseline_of(c, n_branches) for c in args.categories}
     text = table(runs, baselines)
     print(f"\n{runs[0]['protocol']} test shapes; {len(args.seeds)} seeds per category\n{text}")

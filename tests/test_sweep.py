@@ -1,0 +1,22 @@
+"""sweep.py: the results table over categories and seeds."""
+import json
+
+import sweep
+
+
+def fake_run(root, category, seed, miou, post):
+    folder = root / f"{category}-{seed}"
+    folder.mkdir(parents=True)
+    (folder / "metrics.json").write_text(json.dumps(
+        {"miou": miou, "protocol": "held-out", "postprocessed": {"miou": post}}))
+    (folder / "history.json").write_text(json.dumps([{"step": 8000, "elapsed_s": 360.0}]))
+
+
+def test_finished_runs_are_read_not_trained_and_tabled(tmp_path):
+    fake_run(tmp_path, "chair", 0, 0.8, 0.85)
+    fake_run(tmp_path, "chair", 1, 0.9, 0.95)
+    runs = sweep.run_all([("chair", 0), ("chair", 1)], str(tmp_path), [], parallel=2)
+    assert [r["miou"] for r in runs] == [0.8, 0.9] and runs[0]["minutes"] == 6.0
+    text = sweep.table(runs, {"chair": 0.5})
+    # mean 0.85, sample sd of (0.8, 0.9) = 0.0707
+    assert "| chair | 0.850 ± 0.071 | 0.800, 0.900 | 0.900 ± 0.071 | 0.500 | 6.0 |" in text
