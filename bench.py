@@ -1,0 +1,181 @@
+"""Speed and memory of DAE-Net's training step on this machine (paper Section 3.4 trains
+for 8 hours on a V100; this file says what a CPU does with the same network).
+
+Measures, in one run, and prints a table (and `--json FILE`):
+
+- the machine's dense matmul peak (a large square `torch.matmul`), GFLOP/s;
+- for the toy configuration (trainer.py's defaults) and the paper's (N = 16, batch 16,
+  8,192 points, 64^3 input, width 64): training steps per second (forward, backward,
+  Adam), point-branch evaluations per second, and the step's floating-point work counted by
+  `torch.utils.flop_counter` (every matmul and convolution, forward and backward) divided by
+  its time, as a fraction of the peak;
+- the batched branches (one batched matmul per layer, `branches.py`) against a plain
+  per-branch Python loop on the same weights, as a ratio of step times;
+- (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
+  default run, `python trainer.py`, read from its `history.json` (`test_miou` per era).
+
+    python bench.py [--quick] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import torch
+from torch.nn import functional as F
+from torch.utils.flop_counter import FlopCounterMode
+
+from branches import DEFORMER_SLOPE, DAENet
+from losses import total_loss
+from trainer import PAPER_SETTINGS, TrainConfig
+
+PEAK_MATRIX = 2048  # side of the square matmul that measures the peak (large enough to saturate)
+TARGET_MIOU = 0.90  # the quality clock: seconds until the default run's test mIoU reaches this
+
+
+def best_seconds(fn, repeats: int, warmup: int = 1) -> float:
+    """The fastest of `repeats` timed calls (after `warmup` untimed ones)."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def matmul_peak_gflops(repeats: int = 5) -> float:
+    a, b = torch.randn(PEAK_MATRIX, PEAK_MATRIX), torch.randn(PEAK_MATRIX, PEAK_MATRIX)
+    return 2 * PEAK_MATRIX ** 3 / best_seconds(lambda: torch.matmul(a, b), repeats) / 1e9
+
+
+def batch_for(cfg: TrainConfig, gen: torch.Generator):
+    R, B, P = cfg.voxel_resolution, cfg.batch_size, cfg.points_per_shape
+    voxels = (torch.rand(B, R, R, R, generator=gen) > 0.7).float()
+    points = torch.rand(B, P, 3, generator=gen) - 0.5
+    values = (torch.rand(B, P, generator=gen) > 0.5).float()
+    return voxels, points, values
+
+
+def loop_forward(model: DAENet, voxels, points):
+    """The same network as `branches.Branches.forward`, one branch at a time (the plain way)."""
+    code = model.encoder(voxels)
+    br = model.branches
+    occ = []
+    for i in range(br.n_branches):
+        A = code.affine[:, i]  # (B, 3, 4)
+        p_local = points @ A[..., :3].transpose(1, 2) + A[:, None, :, 3]  # (B, P, 3)
+        d, g = br.deformer, br.template
+        h = F.leaky_relu(p_local @ d.weights[0][i] + (code.latent[:, i] @ br.deformer_latent[i])[:, None]
+                         + d.biases[0][i], DEFORMER_SLOPE)
+        h = F.leaky_relu(h @ d.weights[1][i] + d.biases[1][i], DEFORMER_SLOPE)
+        offsets = h @ d.weights[2][i] + d.biases[2][i]
+        x = F.relu((p_local + offsets) @ g.weights[0][i] + g.biases[0][i])
+        x = F.relu(x @ g.weights[1][i] + g.biases[1][i])
+        G = torch.sigmoid(x @ g.weights[2][i] + g.biases[2][i]).squeeze(-1)  # (B, P)
+        occ.append((code.existence[:, i, None] * G, offsets))
+    O = torch.stack([o for o, _ in occ], 1)  # (B, N, P)
+    return O.sum(1), O.max(1).values, torch.stack([d for _, d in occ], 1), code.existence
+
+
+def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    voxels, points, values = batch
+
+    def step():
+        if loop:
+            o_sum, o_max, offsets, existence = loop_forward(model, voxels, points)
+        else:
+            out = model(voxels, points)
+            o_sum, o_max, offsets, existence = out.o_sum, out.o_max, out.offsets, out.existence
+        loss, _ = total_loss(o_sum, o_max, values, offsets, existence, gamma=cfg.gamma)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    return step
+
+
+def step_flops(step) -> int:
+    with FlopCounterMode(display=False) as counter:
+        step()
+    return counter.get_total_flops()
+
+
+def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
+                   warmup: int = 2) -> dict:
+    torch.manual_seed(0)
+    model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
+    batch = batch_for(cfg, torch.Generator().manual_seed(0))
+    step = step_fn(cfg, model, batch)
+    flops = step_flops(step)  # counting runs one step: it is the first warm-up step too
+    seconds = best_seconds(step, repeats, warmup=warmup)
+    result = {"steps_per_s": 1 / seconds, "step_ms": 1000 * seconds, "gflop_per_step": flops / 1e9,
+              "gflops": flops / seconds / 1e9, "peak_fraction": flops / seconds / 1e9 / peak,
+              "point_branch_evals_per_s": cfg.batch_size * cfg.points_per_shape * cfg.branches / seconds}
+    if with_loop:
+        loop_seconds = best_seconds(step_fn(cfg, model, batch, loop=True), repeats, warmup=2)
+        result["loop_step_ms"] = 1000 * loop_seconds
+        result["batched_vs_loop"] = loop_seconds / seconds
+    return result
+
+
+def default_run(out_dir: str) -> dict:
+    """Peak memory and the quality clock of the default `python trainer.py`, in a child process."""
+    cmd = [sys.executable, "trainer.py", "--out", out_dir, "--no-figures"]
+    subprocess.run(cmd, check=True, cwd=os.path.dirname(os.path.abspath(__file__)))
+    peak_rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # Linux: KiB
+    with open(os.path.join(out_dir, "history.json")) as f:
+        history = json.load(f)
+    reached = [r for r in history if r.get("test_miou", 0.0) >= TARGET_MIOU]
+    return {"peak_rss_mb": peak_rss_mb,
+            "time_to_miou_090_s": reached[0]["elapsed_s"] if reached else None,
+            "final_test_miou": history[-1].get("test_miou")}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Speed and memory of the training step.")
+    ap.add_argument("--quick", action="store_true", help="a few repeats; skip the slow entries")
+    ap.add_argument("--json", default=None, help="also write the results to this file")
+    args = ap.parse_args(argv)
+    torch.set_flush_denormal(True)  # as trainer.py does
+    repeats = 3 if args.quick else 10
+    peak = matmul_peak_gflops()
+    toy = TrainConfig()
+    paper = TrainConfig(**{k: v for k, v in PAPER_SETTINGS.items() if k != "minutes"})
+    print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s", flush=True)
+    results = {"threads": torch.get_num_threads(), "matmul_peak_gflops": peak}
+    for name, cfg in (("toy", toy), ("paper", paper)):
+        slow = name == "paper"  # seconds a step: one timed step after the counted one
+        r = measure_config(cfg, peak, 1 if slow else repeats, with_loop=not slow, warmup=0 if slow else 2)
+        results[name] = r
+        print(f"{name:5s} N={cfg.branches} B={cfg.batch_size} P={cfg.points_per_shape} "
+              f"R={cfg.voxel_resolution} H={cfg.hidden}: {r['step_ms']:.1f} ms/step, "
+              f"{r['steps_per_s']:.2f} steps/s, {r['gflop_per_step']:.2f} GFLOP/step, "
+              f"{r['gflops']:.1f} GFLOP/s = {100 * r['peak_fraction']:.1f}% of peak, "
+              f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s", flush=True)
+    results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
+    print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
+          f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
+    results.update({"peak_rss_mb": None, "time_to_miou_090_s": None})
+    if not args.quick:
+        with tempfile.TemporaryDirectory() as tmp:
+            results.update(default_run(os.path.join(tmp, "run")))
+        t = results["time_to_miou_090_s"]
+        print(f"default run: peak RSS {results['peak_rss_mb']:.0f} MB, test mIoU "
+              f"{results['final_test_miou']:.3f}, reached {TARGET_MIOU} "
+              + (f"after {t:.0f} s" if t is not None else "never"))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

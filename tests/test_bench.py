@@ -1,0 +1,23 @@
+"""bench.py --quick keeps working and writes the JSON other tools read (no timing asserted)."""
+import json
+
+import bench
+
+
+def test_quick_bench_writes_every_entry(tmp_path):
+    out = tmp_path / "bench.json"
+    assert bench.main(["--quick", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["matmul_peak_gflops"] > 0
+    for name in ("toy", "paper"):
+        assert r[name]["steps_per_s"] > 0 and 0 < r[name]["peak_fraction"] < 1
+        assert r[name]["gflop_per_step"] > 0
+    assert r["batched_vs_loop"] > 0
+    assert r["time_to_miou_090_s"] is None and r["peak_rss_mb"] is None  # slow entries skipped
+
+
+def test_flop_count_of_a_known_step_matches_hand_count():
+    import torch
+    # one (4 x 8) @ (8 x 2) matmul forward: 2 * 4 * 8 * 2 = 128 FLOP; backward of both operands 256
+    a, b = torch.randn(4, 8, requires_grad=True), torch.randn(8, 2, requires_grad=True)
+    assert bench.step_flops(lambda: (a @ b).sum().backward()) == 128 + 256
