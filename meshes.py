@@ -1,4 +1,5 @@
-"""Surfaces of what the network learned, as triangle meshes, and PLY files of them.
+"""Surfaces of what the network learned (paper Section 3.1 and the teaser, Figure 1), as
+triangle meshes, and PLY files of them.
 
 - `reconstructions`: the surface O_max = 0.5 of each shape, O_max(p) = max_i O_i(p)
   (Sec. 3.1), each vertex and face in the branch of largest O_i there (label(p) =
