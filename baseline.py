@@ -3,8 +3,8 @@
 Every mIoU in this project is read next to this number. k-means over the training shapes'
 labelled surface points gives N fixed centroids in space; each test point is labelled with
 its nearest centroid, as if the centroids were DAE-Net's N branches; then the same
-branch -> part labelling and mIoU as the paper's Section 4.1 (`evaluate.assign_labels`,
-`evaluate.mean_iou`). If a data set lets this score high, its parts sit at fixed places
+branch -> part labelling and mIoU as the paper's Section 4.1 (`metrics.assign_labels`,
+`metrics.mean_iou`). If a data set lets this score high, its parts sit at fixed places
 and a high mIoU of DAE-Net there says little.
 
 Fed by: a `ShapeSet` (`toy_data.py`, `paper_data.py`) with labelled surface points.
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evaluate import CHUNK_CELLS, apply_mapping, assign_labels, mean_iou
+from metrics import CHUNK_CELLS, apply_mapping, assign_labels, mean_iou
 
 # k-means of the spatial baseline: Lloyd iterations stop when no point changes centroid,
 # or after this many (k-means on a few 3D blobs converges in tens of iterations).

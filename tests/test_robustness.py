@@ -283,7 +283,7 @@ def assert_same_weights(a: dict, b: dict) -> None:
 
 
 def without_times(history):
-    return [{k: v for k, v in r.items() if k != "seconds"} for r in history]
+    return [{k: v for k, v in r.items() if k not in ("seconds", "elapsed_s")} for r in history]
 
 
 def test_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, data):
