@@ -15,6 +15,12 @@ G_i is the part *template* (an implicit occupancy MLP shared by all shapes), D_i
 tensor of shape (N, in, out), so there is no Python loop over branches in the forward pass.
 `revive(i)` (Section 3.3) re-initialises exactly branch i; `trainer.py` calls it.
 
+The ablation's base model B (Section 4.2, "N MLP branches G_i, each taking point
+coordinates p and shape latent code as input") is the same network with two switches:
+`affine=False` drops A_i (p_i^local = p) and `template_latent=True` conditions G_i on Z_i,
+G_i(p_hat_i, Z_i), through a per-shape bias in its first layer exactly as D_i takes Z_i.
+`ablation.py` names every variant of Table 2; the defaults are the full model.
+
 Fed by: `encoder.py` (A_i, Z_i, P_i) and the query points p. Feeds: `losses.py`
 (O_sum, O_max, offsets, P_i) and `evaluate.py` (O_i for labels).
 
@@ -43,6 +49,10 @@ DEFORMER_LAST_SCALE = 0.01
 # constant by 64/H keeps that blob the same at any hidden width H.
 RELEASE_HIDDEN = 64
 TEMPLATE_LAST_INIT = -math.sqrt(3.14 * 4 / RELEASE_HIDDEN)
+# The base model's G_i(p, Z_i) starts with its Z_i weight at zero: it then starts as the same
+# soft blob as the full model's templates (the blob above needs a zero first-layer bias), and
+# learns how much Z_i shifts it (its gradient is Z_i times that of the first layer's bias).
+TEMPLATE_LATENT_INIT = 0.0
 
 
 @dataclass
@@ -54,7 +64,7 @@ class BranchOutput:
     o_sum: torch.Tensor  # O_sum = sum_i O_i, (B, P)
     o_max: torch.Tensor  # O_max = max_i O_i, (B, P)
     offsets: torch.Tensor  # dp_i^local = D_i(p_i^local, Z_i), (B, N, P, 3); zeros without D
-    p_local: torch.Tensor  # p_i^local = A_i p', (B, N, P, 3)
+    p_local: torch.Tensor  # p_i^local = A_i p' (= p without A_i, the base model), (B, N, P, 3)
     existence: torch.Tensor  # P_i, (B, N)
 
 
@@ -88,19 +98,28 @@ class BranchMLP(nn.Module):
 
 
 class Branches(nn.Module):
-    """The N branches: deformers D_i: (p_local, Z_i) -> dp and templates G_i: p_hat -> [0, 1]."""
+    """The N branches: deformers D_i: (p_local, Z_i) -> dp and templates G_i: p_hat -> [0, 1]
+    (with `template_latent`, the base model's G_i: (p_hat, Z_i) -> [0, 1])."""
 
-    def __init__(self, n_branches: int, hidden: int = 32, z_dim: int = Z_DIM):
+    def __init__(self, n_branches: int, hidden: int = 32, z_dim: int = Z_DIM,
+                 affine: bool = True, template_latent: bool = False):
         super().__init__()
         if n_branches < 1 or hidden < 1:
             raise ValueError(f"need n_branches >= 1 and hidden >= 1, got {n_branches}, {hidden}")
         self.n_branches, self.hidden, self.z_dim = n_branches, hidden, z_dim
+        # Fixed at construction (unlike `deform`, which the figures switch per call), so no
+        # caller can put A_i back into a base model by forgetting an argument.
+        self.use_affine, self.use_template_latent = affine, template_latent
         # D_i: (3 + Z) -> H -> H -> 3. The Z part of the first layer is kept as its own
         # weight, applied once per shape instead of once per point.
         self.deformer = BranchMLP(n_branches, [3, hidden, hidden, 3], DEFORMER_SLOPE)
         self.deformer_latent = nn.Parameter(torch.empty(n_branches, z_dim, hidden))  # (N, Z, H)
         # G_i: 3 -> H -> H -> 1, then a sigmoid.
         self.template = BranchMLP(n_branches, [3, hidden, hidden, 1], TEMPLATE_SLOPE)
+        # The base model's G_i(p, Z_i): the Z part of its first layer, as D_i's above. The
+        # paper's B takes "shape latent code"; we give it the same Z_i (Z_DIM = 4) as D_i.
+        self.template_latent = (nn.Parameter(torch.empty(n_branches, z_dim, hidden))  # (N, Z, H)
+                                if template_latent else None)
         for i in range(n_branches):
             self.reset_branch(i)
 
@@ -124,6 +143,8 @@ class Branches(nn.Module):
             else:
                 w[i].fill_(TEMPLATE_LAST_INIT * RELEASE_HIDDEN / H)
             b[i].zero_()
+        if self.template_latent is not None:  # see TEMPLATE_LATENT_INIT
+            self.template_latent[i].fill_(TEMPLATE_LATENT_INIT)
 
     def deform(self, p_local: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
         """dp_i^local = D_i(p_i^local, Z_i): p_local (N, B, P, 3), latent (B, N, Z) -> (N, B, P, 3)."""
@@ -131,23 +152,34 @@ class Branches(nn.Module):
         shape_bias = torch.einsum("bnz,nzh->nbh", latent, self.deformer_latent)  # (N, B, H)
         return self.deformer(p_local.reshape(N, B * P, 3), shape_bias).view(N, B, P, 3)
 
-    def templates(self, p_hat: torch.Tensor) -> torch.Tensor:
-        """G_i(p_hat_i): p_hat (N, M, 3) in each template's canonical frame -> (N, M) in [0, 1]."""
-        return torch.sigmoid(self.template(p_hat)).squeeze(-1)
+    def templates(self, p_hat: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:
+        """G_i(p_hat_i): p_hat (N, M, 3) in each template's canonical frame -> (N, M) in [0, 1].
+        The base model's G_i(p_hat_i, Z_i) also needs latent Z_i (B, N, Z), M = B * P."""
+        if self.template_latent is None:
+            return torch.sigmoid(self.template(p_hat)).squeeze(-1)
+        if latent is None:
+            raise ValueError("this model's templates are conditioned on Z_i (template_latent): "
+                             "give the latent codes")
+        shape_bias = torch.einsum("bnz,nzh->nbh", latent, self.template_latent)  # (N, B, H)
+        return torch.sigmoid(self.template(p_hat, shape_bias)).squeeze(-1)
 
     def forward(self, points: torch.Tensor, code: EncoderOutput, deform: bool = True) -> BranchOutput:
         B, P, _ = points.shape
         N = self.n_branches
-        A = code.affine  # (B, N, 3, 4)
-        # p_i^local = A_i p' with p' = [p; 1]  -> branch-major (N, B, P, 3)
-        p_local = torch.einsum("bnij,bpj->nbpi", A[..., :3], points) + A[..., 3].transpose(0, 1).unsqueeze(2)
+        if self.use_affine:
+            A = code.affine  # (B, N, 3, 4)
+            # p_i^local = A_i p' with p' = [p; 1]  -> branch-major (N, B, P, 3)
+            p_local = torch.einsum("bnij,bpj->nbpi", A[..., :3], points) + A[..., 3].transpose(0, 1).unsqueeze(2)
+        else:  # the ablation's base model B: no A_i, every branch sees p itself
+            p_local = points.unsqueeze(0).expand(N, B, P, 3)  # (N, B, P, 3)
         if deform:
             offsets = self.deform(p_local, code.latent)  # dp_i^local, (N, B, P, 3)
             p_hat = p_local + offsets  # p_hat_i = p_i^local + dp_i^local
         else:  # the affine-only model (the ablation's T): no D_i, dp = 0
             offsets = torch.zeros_like(p_local)
             p_hat = p_local
-        G = self.templates(p_hat.reshape(N, B * P, 3)).view(N, B, P)  # G_i(p_hat_i)
+        # G_i(p_hat_i); in the base model G_i(p_hat_i, Z_i)
+        G = self.templates(p_hat.reshape(N, B * P, 3), code.latent).view(N, B, P)  # (N, B, P)
         # O_i(p) = P_i * G_i(p_hat_i)
         O = code.existence.transpose(0, 1).unsqueeze(2) * G  # (N, B, P)
         return BranchOutput(
@@ -165,11 +197,15 @@ class DAENet(nn.Module):
     """The whole deforming auto-encoder: E, then the N branches (Figure 2 of the paper)."""
 
     def __init__(self, n_branches: int = 8, resolution: int = 16, encoder_width: int = 8,
-                 hidden: int = 32, deform: bool = True):
+                 hidden: int = 32, deform: bool = True, affine: bool = True,
+                 template_latent: bool = False):
+        """deform=False drops D_i (the ablation's T); affine=False drops A_i and
+        template_latent=True conditions G_i on Z_i (both together: the ablation's B)."""
         super().__init__()
         self.n_branches, self.resolution, self.use_deform = n_branches, resolution, deform
+        self.use_affine = affine
         self.encoder = Encoder(n_branches, resolution, encoder_width)
-        self.branches = Branches(n_branches, hidden)
+        self.branches = Branches(n_branches, hidden, affine=affine, template_latent=template_latent)
 
     def forward(self, voxels: torch.Tensor, points: torch.Tensor) -> BranchOutput:
         """voxels V (B, R, R, R), query points p (B, P, 3) in [-0.5, 0.5]^3."""
@@ -187,7 +223,9 @@ class DAENet(nn.Module):
         self.encoder.reset_branch_rows(i)
 
     @torch.no_grad()
-    def query_templates(self, points: torch.Tensor) -> torch.Tensor:
-        """G_i(p) for every template in its own canonical frame: points (M, 3) -> (N, M)."""
+    def query_templates(self, points: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:
+        """G_i(p) for every template in its own canonical frame: points (M, 3) -> (N, M).
+        The base model's G_i(p, Z_i) needs one latent code per branch, latent (N, Z)."""
         N = self.n_branches
-        return self.branches.templates(points.unsqueeze(0).expand(N, -1, -1).contiguous())
+        z = None if latent is None else latent.unsqueeze(0)  # (1, N, Z): one "shape"
+        return self.branches.templates(points.unsqueeze(0).expand(N, -1, -1).contiguous(), z)

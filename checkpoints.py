@@ -165,7 +165,8 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig
 
 # The fields that make a run: its network and its data. A resumed run must agree on them;
 # the others (lr, gamma, eras, minutes, ...) may change from one session to the next.
-MODEL_FIELDS = ("branches", "hidden", "encoder_width", "deform", "voxel_resolution")
+MODEL_FIELDS = ("branches", "hidden", "encoder_width", "deform", "affine", "template_latent",
+                "voxel_resolution")
 DATA_FIELDS = ("sample_resolution", "transductive")
 TOY_FIELDS = ("category", "data_seed", "n_train", "n_test")  # only when training on toy shapes
 FILE_FIELDS = ("data", "test_data")  # compared by file name, so a moved folder still resumes

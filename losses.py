@@ -24,6 +24,9 @@ BETA = 100.0  # weight of L_deform (paper: "and beta = 100")
 # gamma, the weight of L_sparse, "needs to be set according to the desired granularity";
 # the paper tries 0.02, 0.01, 0.002, 0.001. It has no default here: the caller chooses.
 PAPER_GAMMAS = (0.02, 0.01, 0.002, 0.001)
+# Eq. 6 has no weight on L_recon^sum, i.e. 1. The ablation's B_M (Section 4.2, "only
+# L_recon^max") sets it to 0, as B_S ("only L_recon^sum") sets alpha to 0.
+SUM_WEIGHT = 1.0
 RELEASE_OUTSIDE_CLAMP = 0.1  # NOTE(official code): the release's floor for outside points
 RELEASE_WARMUP_START = 0.001  # NOTE(official code): regularisers start each era at 0.001x
 RELEASE_WARMUP_STAGES = 10  # NOTE(official code): ...and step up over the era's 10 epochs
@@ -82,12 +85,13 @@ def era_warmup_weight(step_in_era: int, era_length: int) -> float:
 def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
                offsets: torch.Tensor, existence: torch.Tensor, *, gamma: float,
                alpha: float = ALPHA, beta: float = BETA, outside_clamp: float | None = None,
-               deform_weight: torch.Tensor | None = None,
-               regulariser_scale: float = 1.0) -> tuple[torch.Tensor, dict[str, float]]:
+               deform_weight: torch.Tensor | None = None, regulariser_scale: float = 1.0,
+               sum_weight: float = SUM_WEIGHT) -> tuple[torch.Tensor, dict[str, float]]:
     """Eq. 6 and its terms (as floats, for logging).
 
     `regulariser_scale` multiplies beta and gamma (1 = the paper; `era_warmup_weight` gives
-    the release's ramp).
+    the release's ramp). `sum_weight` multiplies L_recon^sum (1 = Eq. 6; 0 = the ablation's
+    B_M). All terms are still computed and logged whatever their weight.
     """
     terms = {
         "recon_sum": recon_sum_loss(o_sum, target, outside_clamp),
@@ -96,6 +100,7 @@ def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
         "sparse": sparsity_loss(existence),
     }
     # Eq. (6): L = L_recon^sum + alpha L_recon^max + beta L_deform + gamma L_sparse
-    loss = (terms["recon_sum"] + alpha * terms["recon_max"]
+    # (L_recon^sum weighted by sum_weight, 1 in Eq. 6, so B_M can switch it off)
+    loss = (sum_weight * terms["recon_sum"] + alpha * terms["recon_max"]
             + regulariser_scale * (beta * terms["deform"] + gamma * terms["sparse"]))
     return loss, {name: float(value.detach()) for name, value in terms.items()}

@@ -108,6 +108,15 @@ def existence_rates(model, shapes, batch_size: int = 64) -> np.ndarray:
     return torch.cat(rates).mean(0).cpu().numpy()
 
 
+def mean_latents(model, shapes, batch_size: int = 64) -> torch.Tensor:
+    """E_V Z_i^V over a shape set, (N, Z): the code at which to draw the base model's
+    G_i(p, Z_i), which has no shape-free template (ablation B, Sec. 4.2)."""
+    with evaluating(model):
+        codes = [encode(model, shapes.voxels[s:s + batch_size]).latent
+                 for s in range(0, len(shapes), batch_size)]
+    return torch.cat(codes).mean(0)  # (N, Z)
+
+
 # --- Meshes -------------------------------------------------------------------------------
 
 

@@ -9,7 +9,8 @@ baseline of `baseline.py` on the same test shapes, and writes it as JSON.
 
 Extra options after `--` go to every trainer run unchanged, e.g. `-- --minutes 5`. A run
 folder that already holds `metrics.json` is read, not trained again, so an interrupted
-sweep continues where it stopped.
+sweep continues where it stopped. `ablation.py` runs its variants through `run_all` too,
+each job tagged with its variant and carrying the options that make it that variant.
 """
 from __future__ import annotations
 
@@ -20,55 +21,100 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import asdict
+from typing import NamedTuple
 
 from baseline import spatial_baseline
 from toy_data import CATEGORIES
-from trainer import TrainConfig, load_data
+from trainer import TrainConfig, load_data, option, parse_args
 
 
-def start_one(category: str, seed: int, out_root: str, extra: list[str]):
-    """Start one trainer run (a child process); None if its run folder is already finished."""
-    out = os.path.join(out_root, f"{category}-{seed}")
+class Job(NamedTuple):
+    """One trainer run. `tag` (e.g. an ablation variant) prefixes its folder's name and
+    `extra` holds the options that only this run gets, after the sweep-wide ones."""
+
+    category: str
+    seed: int
+    tag: str = ""
+    extra: tuple = ()
+
+    def folder(self) -> str:
+        """The run folder's name: <category>-<seed>, or <tag>-<category>-<seed>."""
+        return f"{self.tag}-{self.category}-{self.seed}" if self.tag else f"{self.category}-{self.seed}"
+
+
+# TrainConfig fields that do not change what a run computes: a finished run folder is reused
+# whatever they were.
+NOT_RESULT_FIELDS = ("device", "out", "threads", "log_every", "figures")
+
+
+def settings_changed(folder: str, args: list[str]) -> list[str]:
+    """The result-changing settings of the finished run in `folder` (its config.json) that the
+    trainer options `args` would now set otherwise ([] if none, or if it has no config.json)."""
+    path = os.path.join(folder, "config.json")
+    if not os.path.isfile(path):
+        return []
+    with open(path) as f:
+        saved = json.load(f)
+    wanted, defaults = asdict(parse_args(args)[0]), asdict(TrainConfig())
+    # a field an older config.json lacks was run at its default (new fields keep the old path)
+    before = {k: saved.get(k, defaults[k]) for k in wanted}
+    return [f"{option(k)} {before[k]!r} there, {v!r} now" for k, v in wanted.items()
+            if k not in NOT_RESULT_FIELDS and before[k] != v]
+
+
+def start_one(job: Job, out_root: str, extra: list[str]):
+    """Start one trainer run (a child process); None if its run folder is already finished
+    with the same settings (reused; with other settings: a ValueError, nothing is overwritten)."""
+    out = os.path.join(out_root, job.folder())
+    args = ["--category", job.category, "--seed", str(job.seed), "--out", out, *extra, *job.extra]
     if os.path.isfile(os.path.join(out, "metrics.json")):  # finished earlier: reuse it
+        changed = settings_changed(out, args)
+        if changed:
+            raise ValueError(f"{out} is a finished run with other settings ({'; '.join(changed)}); "
+                             "delete it or choose another --out")
         return None
-    cmd = [sys.executable, "trainer.py", "--category", category, "--seed", str(seed), "--out", out,
-           *extra]
-    log = open(os.path.join(out_root, f"{category}-{seed}.log"), "w")
+    cmd = [sys.executable, "trainer.py", *args]
+    log = open(os.path.join(out_root, f"{job.folder()}.log"), "w")
     return subprocess.Popen(cmd, cwd=os.path.dirname(os.path.abspath(__file__)), stdout=log,
                             stderr=subprocess.STDOUT)
 
 
-def read_one(category: str, seed: int, out_root: str) -> dict:
-    out = os.path.join(out_root, f"{category}-{seed}")
+def read_one(job: Job, out_root: str) -> dict:
+    out = os.path.join(out_root, job.folder())
     with open(os.path.join(out, "metrics.json")) as f:
         metrics = json.load(f)
     with open(os.path.join(out, "history.json")) as f:
         history = json.load(f)
     post = metrics.get("postprocessed", {}).get("miou")
-    return {"category": category, "seed": seed, "miou": metrics["miou"], "miou_post": post,
-            "protocol": metrics["protocol"], "minutes": history[-1].get("elapsed_s", 0.0) / 60,
-            "steps": history[-1]["step"], "eras": len(history)}
+    return {"category": job.category, "seed": job.seed, "tag": job.tag, "miou": metrics["miou"],
+            "miou_post": post, "protocol": metrics["protocol"],
+            "minutes": history[-1].get("elapsed_s", 0.0) / 60, "steps": history[-1]["step"],
+            "eras": len(history), "alive": history[-1].get("alive"), "folder": out}
 
 
-def run_all(jobs: list[tuple[str, int]], out_root: str, extra: list[str], parallel: int) -> list:
-    """Run the (category, seed) jobs, `parallel` at a time, and read their results."""
+def run_all(jobs: list, out_root: str, extra: list[str], parallel: int) -> list:
+    """Run the jobs (Job, or (category, seed) tuples), `parallel` at a time, and read their
+    results."""
+    jobs = [Job(*job) for job in jobs]
     os.makedirs(out_root, exist_ok=True)
     pending, running = list(jobs), []
     while pending or running:
         while pending and len(running) < parallel:
             job = pending.pop(0)
-            proc = start_one(*job, out_root, extra)
+            proc = start_one(job, out_root, extra)
             if proc is not None:
                 running.append((job, proc))
-                print(f"started {job[0]} seed {job[1]}", flush=True)
+                print(f"started {job.folder()}", flush=True)
         for job, proc in list(running):
             if proc.poll() is not None:
                 running.remove((job, proc))
                 if proc.returncode != 0:
-                    raise RuntimeError(f"{job} failed; see {out_root}/{job[0]}-{job[1]}.log")
-                print(f"finished {job[0]} seed {job[1]}", flush=True)
-        time.sleep(1)
-    return [read_one(*job, out_root) for job in jobs]
+                    raise RuntimeError(f"{job.folder()} failed; see {out_root}/{job.folder()}.log")
+                print(f"finished {job.folder()}", flush=True)
+        if running:  # nothing to wait for once every job is started and finished (or reused)
+            time.sleep(1)
+    return [read_one(job, out_root) for job in jobs]
 
 
 def baseline_of(category: str, n_branches: int) -> float:
@@ -110,7 +156,11 @@ def main(argv=None) -> int:
     if "--branches" in extra:
         n_branches = int(extra[extra.index("--branches") + 1])
     jobs = [(c, s) for c in args.categories for s in args.seeds]
-    runs = run_all(jobs, args.out, extra, args.parallel)
+    try:
+        runs = run_all(jobs, args.out, extra, args.parallel)
+    except (ValueError, RuntimeError) as e:  # a run failed, or a reused folder does not fit
+        print(f"sweep.py: {e}", file=sys.stderr, flush=True)
+        return 1
     baselines = {c: baseline_of(c, n_branches) for c in args.categories}
     text = table(runs, baselines)
     print(f"\n{runs[0]['protocol']} test shapes; {len(args.seeds)} seeds per category\n{text}")

@@ -38,7 +38,7 @@ import torch
 from branches import DAENet
 from checkpoints import (load_resumable, prepare_run_dir, remove_stale_temporaries, save_atomically,
                          write_json)
-from losses import ALPHA, BETA, era_warmup_weight, total_loss
+from losses import ALPHA, BETA, SUM_WEIGHT, era_warmup_weight, total_loss
 from shapes import ShapeSet, check_shape_set
 from toy_data import CATEGORIES, DEFAULT_CATEGORY, make_toy_set
 
@@ -70,9 +70,14 @@ class TrainConfig:
     hidden: int = 32  # hidden width of D_i and G_i; paper release: 64
     encoder_width: int = 8  # ef, the encoder's first channel count; paper release: 16
     deform: bool = True  # use the deformers D_i (False = the ablation's affine-only T)
+    # The ablation's base model B (Section 4.2; ablation.py): affine=False drops A_i
+    # (p_i^local = p), template_latent=True conditions G_i on the shape's Z_i, G_i(p, Z_i).
+    affine: bool = True  # use the affine transforms A_i (False = the ablation's B)
+    template_latent: bool = False  # G_i(p_hat, Z_i) instead of a shared template G_i(p_hat)
     # --- loss (Eq. 6) ---
     gamma: float = 0.002  # weight of L_sparse; paper: chosen per category from 0.02/0.01/0.002/0.001
-    alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1
+    alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
+    sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
     beta: float = BETA  # weight of L_deform; paper: 100
     outside_clamp: float | None = None  # release: 0.1 (losses.py); None = the paper's plain squared error
     mask_offsets: bool = False  # release: True, offsets weighted by the detached G_i in L_deform
@@ -111,10 +116,12 @@ class TrainConfig:
         for name in ["seed", "data_seed", "log_every", "threads"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
-        for name in ["gamma", "alpha", "beta"]:
+        for name in ["gamma", "alpha", "beta", "sum_weight"]:
             value = getattr(self, name)
             if not 0 <= value < math.inf:  # `not` so that nan is refused too
                 raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")
+        if self.alpha == 0 and self.sum_weight == 0:
+            raise ValueError("--alpha 0 with --sum-weight 0 leaves no reconstruction loss to train on")
         for name in ["lr", "keep_tolerance"]:
             value = getattr(self, name)
             if not 0 < value < math.inf:
@@ -147,7 +154,8 @@ class TrainConfig:
 
 
 def build_model(cfg: TrainConfig) -> DAENet:
-    return DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
+    return DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform,
+                  affine=cfg.affine, template_latent=cfg.template_latent)
 
 
 # ----------------------------------------------------------------------------- data
@@ -299,7 +307,7 @@ class Trainer:
                 out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=cfg.gamma,
                 alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp,
                 deform_weight=out.template_occupancy if cfg.mask_offsets else None,
-                regulariser_scale=scale)
+                regulariser_scale=scale, sum_weight=cfg.sum_weight)
             loss_value = loss.item()  # one sync per step, needed for the era's mean anyway
             if not math.isfinite(loss_value):
                 raise FloatingPointError(self._not_finite_message(k, loss_value, terms))

@@ -42,8 +42,8 @@ from matplotlib.ticker import MaxNLocator
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from meshes import (PART_COLOURS, TEMPLATE_HALF, TEMPLATE_RESOLUTION, WORLD_HALF, Mesh,
-                    branch_rgb, evaluating, existence_rates, grid_points, merge, parts_after,
-                    reconstructions, surface, write_mesh_ply)
+                    branch_rgb, evaluating, existence_rates, grid_points, mean_latents, merge,
+                    parts_after, reconstructions, surface, write_mesh_ply)
 
 # --- Constants --------------------------------------------------------------------------
 
@@ -199,9 +199,11 @@ def templates_figure(model, train_shapes, path: str, existence_rate=None,
     rate = existence_rates(model, train_shapes) if existence_rate is None else existence_rate
     rate = np.asarray(rate, np.float64)
     alive = [i for i in range(model.n_branches) if rate[i] >= dead_threshold]
+    # the ablation's base model has no shared template: draw G_i(p, Z_i) at the mean Z_i
+    latent = mean_latents(model, train_shapes) if model.branches.use_template_latent else None
     with evaluating(model):
         grid = grid_points(TEMPLATE_HALF, TEMPLATE_RESOLUTION)
-        G = model.query_templates(grid.to(next(model.parameters()).device))  # (N, G^3)
+        G = model.query_templates(grid.to(next(model.parameters()).device), latent)  # (N, G^3)
     side = TEMPLATE_RESOLUTION
     meshes = {i: surface(G[i].view(side, side, side).cpu().numpy(), TEMPLATE_HALF, branch=i)
               for i in alive}

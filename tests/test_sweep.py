@@ -1,6 +1,8 @@
 """sweep.py: the results table over categories and seeds."""
 import json
 
+import pytest
+
 import sweep
 
 
@@ -20,3 +22,21 @@ def test_finished_runs_are_read_not_trained_and_tabled(tmp_path):
     text = sweep.table(runs, {"chair": 0.5})
     # mean 0.85, sample sd of (0.8, 0.9) = 0.0707
     assert "| chair | 0.850 ± 0.071 | 0.800, 0.900 | 0.900 ± 0.071 | 0.500 | 6.0 |" in text
+
+
+def test_a_finished_run_with_other_settings_is_refused_not_reused(tmp_path):
+    from dataclasses import asdict
+
+    from trainer import TrainConfig
+
+    fake_run(tmp_path, "chair", 0, 0.8, 0.85)
+    folder = tmp_path / "chair-0"
+    saved = asdict(TrainConfig(category="chair", minutes=1.0, out=str(folder), threads=1))
+    del saved["affine"]  # a run folder from before the field existed ran with its default
+    (folder / "config.json").write_text(json.dumps(saved))
+    same = ["--category", "chair", "--minutes", "1", "--threads", "2"]  # threads: not a result
+    assert sweep.settings_changed(str(folder), same) == []
+    assert sweep.settings_changed(str(folder), [*same, "--no-affine", "--minutes", "2"]) == [
+        "--affine True there, False now", "--minutes 1.0 there, 2.0 now"]
+    with pytest.raises(ValueError, match="other settings"):
+        sweep.run_all([sweep.Job("chair", 0, "", ("--minutes", "2"))], str(tmp_path), [], 1)
