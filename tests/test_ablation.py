@@ -15,6 +15,7 @@ from checkpoints import load_checkpoint
 from encoder import EncoderOutput
 from losses import BETA, total_loss
 from sweep import Job, run_all
+from test_model import perturb_, random_code  # the same helpers as the full model's tests
 from toy_data import make_toy_set
 from trainer import TrainConfig, Trainer
 
@@ -22,21 +23,6 @@ N, H = 3, 8
 TINY = dict(branches=4, hidden=8, encoder_width=2, batch_size=4, points_per_shape=64,
             iou_points_per_shape=128, n_train=8, n_test=4, iters_per_era=2, eras=2)
 TINY_ARGS = [a for k, v in TINY.items() for a in (trainer.option(k), str(v))] + ["--no-figures"]
-
-
-def random_code(B, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    affine = torch.eye(3, 4) + 0.3 * torch.randn(B, N, 3, 4, generator=g)
-    return EncoderOutput(affine=affine, latent=torch.rand(B, N, 4, generator=g),
-                         existence=torch.rand(B, N, generator=g))
-
-
-def perturb_(module, seed=1):
-    """Random values everywhere, so that no test passes because of the initial (zero) values."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for p in module.parameters():
-            p.add_(0.5 * torch.randn(p.shape, generator=g))
 
 
 def changed(code: EncoderOutput, what: str, seed=2) -> EncoderOutput:
