@@ -88,12 +88,15 @@ class BranchMLP(nn.Module):
         last = len(self.weights) - 1
         for k, (w, b) in enumerate(zip(self.weights, self.biases)):
             x = torch.baddbmm(b.unsqueeze(1), x, w)  # (N, M, out_k)
+            # In place from here on: x is a fresh tensor that baddbmm's backward does not
+            # need, so the shape bias and the activation reuse its memory instead of
+            # allocating two more (N, M, H) tensors per layer (a step is memory-bound there).
             if k == 0 and shape_bias is not None:
                 N, M, H = x.shape
                 B = shape_bias.shape[1]
-                x = (x.view(N, B, M // B, H) + shape_bias.unsqueeze(2)).view(N, M, H)
+                x.view(N, B, M // B, H).add_(shape_bias.unsqueeze(2))  # (N, B, P, H) += (N, B, 1, H)
             if k < last:
-                x = F.leaky_relu(x, self.slope) if self.slope else F.relu(x)
+                x = F.leaky_relu(x, self.slope, inplace=True) if self.slope else F.relu(x, inplace=True)
         return x
 
 

@@ -63,9 +63,10 @@ def settings_changed(folder: str, args: list[str]) -> list[str]:
             if k not in NOT_RESULT_FIELDS and before[k] != v]
 
 
-def start_one(job: Job, out_root: str, extra: list[str]):
-    """Start one trainer run (a child process); None if its run folder is already finished
-    with the same settings (reused; with other settings: a ValueError, nothing is overwritten)."""
+def trainer_args(job: Job, out_root: str, extra: list[str]) -> list[str] | None:
+    """trainer.py's options for one job; None if its run folder is already finished with the
+    same settings (reused; with other settings: a ValueError, nothing is overwritten). A folder
+    that an interrupted sweep left with a checkpoint but no metrics is continued (--resume)."""
     out = os.path.join(out_root, job.folder())
     args = ["--category", job.category, "--seed", str(job.seed), "--out", out, *extra, *job.extra]
     if os.path.isfile(os.path.join(out, "metrics.json")):  # finished earlier: reuse it
@@ -73,6 +74,16 @@ def start_one(job: Job, out_root: str, extra: list[str]):
         if changed:
             raise ValueError(f"{out} is a finished run with other settings ({'; '.join(changed)}); "
                              "delete it or choose another --out")
+        return None
+    if os.path.isfile(os.path.join(out, "checkpoint.pt")):  # interrupted earlier: continue it
+        args.append("--resume")  # (trainer.py refuses a checkpoint made with other settings)
+    return args
+
+
+def start_one(job: Job, out_root: str, extra: list[str]):
+    """Start one trainer run (a child process); None if its run folder is already finished."""
+    args = trainer_args(job, out_root, extra)
+    if args is None:
         return None
     cmd = [sys.executable, "trainer.py", *args]
     log = open(os.path.join(out_root, f"{job.folder()}.log"), "w")

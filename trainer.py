@@ -460,6 +460,8 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         else:
             ap.add_argument(flag, type=type(default), default=default, help=help_text)
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last era")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="start afresh in a run folder that holds an earlier run (its files are replaced)")
     ap.add_argument("--paper", action="store_true",
                     help="start from the paper's settings (N=16, 64^3, 2N eras of 125,000 steps: a GPU job)")
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -482,11 +484,16 @@ EXIT_BAD_INPUT = 2  # as argparse exits on a bad option
 EXIT_INTERRUPTED = 130  # 128 + SIGINT: the shell's status of a job stopped by Ctrl-C
 
 
-def start_run(cfg: TrainConfig, resume: bool) -> tuple[Trainer, ShapeSet, ShapeSet | None]:
+def start_run(cfg: TrainConfig, resume: bool,
+              overwrite: bool = False) -> tuple[Trainer, ShapeSet, ShapeSet | None]:
     """The run folder, the data and the trainer (resumed if asked): every mistake in the input
-    surfaces here, as a ValueError, FileNotFoundError or ImportError, before any step."""
+    surfaces here, as a ValueError, FileNotFoundError or ImportError, before any step.
+    An earlier run's checkpoint is never replaced unless `overwrite` says so (no lost work)."""
     prepare_run_dir(cfg.run_dir())  # before the data: making it can take minutes
     ckpt_path = os.path.join(cfg.run_dir(), "checkpoint.pt")
+    if not resume and not overwrite and os.path.isfile(ckpt_path):
+        raise ValueError(f"{cfg.run_dir()} holds an earlier run ({ckpt_path}); continue it with "
+                         "--resume, replace it with --overwrite, or choose another --out")
     if resume:  # likewise: a checkpoint of another run fails before the data is made
         try:
             load_resumable(ckpt_path, cfg)
@@ -517,10 +524,10 @@ def interrupted_message(cfg: TrainConfig, argv: list[str]) -> str:
             f"  python trainer.py {shlex.join(again)}")
 
 
-def run(cfg: TrainConfig, resume: bool) -> int:
+def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
     t0 = time.time()
     try:
-        trainer, train, test = start_run(cfg, resume)
+        trainer, train, test = start_run(cfg, resume, overwrite)
     except (FileNotFoundError, ValueError, ImportError) as e:
         return fail(e)
     protocol = "transductive" if cfg.transductive else "held-out"
@@ -552,7 +559,7 @@ def main(argv=None) -> int:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     try:
-        return run(cfg, args.resume)
+        return run(cfg, args.resume, args.overwrite)
     except KeyboardInterrupt:  # Ctrl-C anywhere: at a safe point in training, or at once outside it
         print(interrupted_message(cfg, argv), file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED

@@ -92,6 +92,20 @@ def test_batched_branches_equal_a_per_branch_loop():
     assert torch.allclose(out.part_occupancy, reference_branch_loop(br, points, code), atol=1e-6)
 
 
+def test_batched_branches_have_the_loops_gradients():
+    """The batched layers work in place (branches.BranchMLP); backward must not notice."""
+    br = Branches(N, H)
+    perturb_(br)
+    points, code = torch.rand(2, 11, 3) - 0.5, random_code(2)
+    weights = torch.rand(2, N, 11)  # a loss that weighs every O_i differently
+    (br(points, code).part_occupancy * weights).sum().backward()
+    batched = [p.grad.clone() for p in br.parameters()]
+    br.zero_grad()
+    (reference_branch_loop(br, points, code) * weights).sum().backward()
+    for name, p, g in zip([n for n, _ in br.named_parameters()], br.parameters(), batched):
+        assert torch.allclose(g, p.grad, atol=1e-5), f"gradient of {name} differs"
+
+
 def test_o_sum_and_o_max_and_absent_parts():
     br = Branches(N, H)
     perturb_(br)

@@ -40,3 +40,13 @@ def test_a_finished_run_with_other_settings_is_refused_not_reused(tmp_path):
         "--affine True there, False now", "--minutes 1.0 there, 2.0 now"]
     with pytest.raises(ValueError, match="other settings"):
         sweep.run_all([sweep.Job("chair", 0, "", ("--minutes", "2"))], str(tmp_path), [], 1)
+
+
+def test_an_interrupted_run_is_continued_not_restarted(tmp_path):
+    job = sweep.Job("chair", 0)
+    assert "--resume" not in sweep.trainer_args(job, str(tmp_path), ["--threads", "1"])
+    (tmp_path / job.folder()).mkdir()
+    (tmp_path / job.folder() / "checkpoint.pt").write_bytes(b"")  # killed after an era
+    assert sweep.trainer_args(job, str(tmp_path), ["--threads", "1"])[-1] == "--resume"
+    fake_run(tmp_path, "chair", 1, 0.8, 0.85)  # finished: not run at all
+    assert sweep.trainer_args(sweep.Job("chair", 1), str(tmp_path), []) is None

@@ -108,6 +108,21 @@ def test_main_writes_the_run_folder_and_resumes(tmp_path, capsys):
     assert 0.0 <= result["miou"] <= 1.0
 
 
+def test_a_second_run_never_replaces_the_first_unless_asked(tmp_path, capsys):
+    args = [a for k, v in TINY.items() if v is not None for a in (trainer.option(k), str(v))] + [
+        "--minutes", "none", "--eras", "1", "--no-figures", "--out", str(tmp_path), "--device", "cpu"]
+    assert trainer.main(args) == 0
+    first = (tmp_path / "checkpoint.pt").read_bytes()
+    capsys.readouterr()
+    assert trainer.main(args + ["--seed", "1"]) == 2  # same folder, no --resume: refused
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--resume" in err and "--overwrite" in err, err
+    assert (tmp_path / "checkpoint.pt").read_bytes() == first  # nothing was touched
+    assert trainer.main(args + ["--seed", "1", "--overwrite"]) == 0
+    assert (tmp_path / "checkpoint.pt").read_bytes() != first
+    assert json.loads((tmp_path / "config.json").read_text())["seed"] == 1
+
+
 def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
