@@ -169,8 +169,9 @@ def refuse_options(extra: list[str], names: list[str], why: str) -> None:
 
 
 def ablation_jobs(variants: list[str], categories: list[str], seeds: list[int]) -> list[Job]:
-    return [Job(c, s, v, tuple(variant_options(v))) for v in variants for c in categories
-            for s in seeds]
+    """Seed by seed: a sweep stopped early has whole tables for its first seeds."""
+    return [Job(c, s, v, tuple(variant_options(v))) for s in seeds for c in categories
+            for v in variants]
 
 
 def common_parser(description: str) -> argparse.ArgumentParser:

@@ -14,10 +14,10 @@ part label is known by construction and a CPU run can be scored in minutes.
 - Surface points are drawn uniformly by area on the primitives and kept only if no other
   primitive contains them, so they lie on the outer surface; each carries its part label.
 
-Parts move and change proportion across shapes (seat height, table height, pendant lamps
-hang from the ceiling), so a baseline that knows only *where* points are, not *what part*
-they belong to, scores well below DAE-Net (`baseline.spatial_baseline`; measured by
-`python toy_data.py --baseline`).
+Parts move and change proportion across shapes (seat height, table height, arc lamps
+hang their shade at mid-height beside the pole), so a baseline that knows only *where*
+points are, not *what part* they belong to, scores well below DAE-Net
+(`baseline.spatial_baseline`; measured by `python toy_data.py --baseline`).
 
 The shapes come in a `shapes.ShapeSet`, the container (and its grid conventions) that
 `paper_data.py` fills from BAE-Net's files too.
@@ -149,9 +149,12 @@ def _table(rng):
     prims += leg_prims
     shelf_t = rng.uniform(0.1, 0.14)
     room = H - top_t - shelf_t - 0.08  # highest shelf bottom leaving a gap under the top
-    shelf = rng.random() < 0.75 and room > 0.06
+    lowest = 0.03  # the shelf's lowest bottom: just off the floor, or clear above a pedestal's foot
+    if legs == "pedestal":
+        lowest = max(p.centre[1] + p.half_box()[1] for p in leg_prims[1:]) + SHELF_CLEARANCE
+    shelf = rng.random() < 0.75 and room > lowest + 0.03
     if shelf:
-        y = rng.uniform(0.03, max(0.06, min(0.6 * (H - top_t), room))) + shelf_t / 2
+        y = rng.uniform(lowest, max(lowest + 0.03, min(0.6 * (H - top_t), room))) + shelf_t / 2
         if legs == "pedestal":
             radius = rng.uniform(0.45, 0.8) * min(W, D) / 2
             prims.append(cylinder((0, y, 0), radius, shelf_t, SHELF))
@@ -173,32 +176,58 @@ def _shade(rng, kind, centre, radius, height, label):
     return ellipsoid(centre, (radius, height / 2, radius), label)  # "globe"
 
 
+# A pedestal table's shelf sits at least this far above the pedestal's foot, so a disc on
+# the floor is always the foot (legs), never a shelf.
+SHELF_CLEARANCE = 0.1
+# An arc lamp's shade hangs at least this far above the base's top, so it never stands on the
+# floor beside the base like a second base.
+ARC_CLEARANCE = 0.1
+
+
+def mirrored_x(p: Primitive) -> Primitive:
+    """The primitive reflected through the plane x = 0. Every primitive here is symmetric in
+    its own local x, so the reflection is the rotation M R M (M = diag(-1, 1, 1)) about the
+    mirrored centre: a proper rotation again."""
+    M = np.array([-1.0, 1.0, 1.0])
+    return Primitive(p.kind, p.centre * M, p.size, p.label, M[:, None] * p.rotation * M)
+
+
 def _lamp(rng):
     BASE, POLE, SHADE = range(3)
-    form = rng.choice(["table", "floor", "pendant", "desk"], p=[0.3, 0.2, 0.3, 0.2])
+    form = rng.choice(["table", "floor", "arc", "desk"], p=[0.25, 0.15, 0.4, 0.2])
     kind = rng.choice(["cone", "drum", "globe"])
     H, pole_r = rng.uniform(0.6, 0.95), rng.uniform(0.05, 0.07)
-    base_r, base_h = rng.uniform(0.12, 0.25), rng.uniform(0.1, 0.18)
-    big = form in ("table", "pendant")  # floor and desk lamps have small shades
+    base_r, base_h = rng.uniform(0.12, 0.3), rng.uniform(0.1, 0.25)
+    big = form == "table"  # the others have small shades
     shade_r = rng.uniform(0.18, 0.42) if big else rng.uniform(0.12, 0.25)
-    shade_h = rng.uniform(0.15, 0.4) if big else rng.uniform(0.12, 0.25)
+    shade_h = rng.uniform(0.15, 0.5) if big else rng.uniform(0.12, 0.3)
     if form == "floor":
         H = rng.uniform(0.85, 0.95)
-    if form == "pendant":  # a canopy at the top (the base), the shade hanging at the bottom
-        base_y, shade_y = H - base_h / 2, shade_h / 2
-    else:
-        base_y, shade_y = base_h / 2, H - shade_h / 2
+    base_y, shade_y = base_h / 2, H - shade_h / 2
     base = cylinder((0, base_y, 0), base_r, base_h, BASE) if rng.random() < 0.7 else \
         box((0, base_y, 0), (2 * base_r, base_h, 2 * base_r), BASE)
-    length = abs(shade_y - base_y)  # the pole joins the base centre to the shade centre
-    pole = cylinder((0, (shade_y + base_y) / 2, 0), pole_r, length, POLE)
+    length = shade_y - base_y  # the pole joins the base centre to the shade centre
+    pole = [cylinder((0, (shade_y + base_y) / 2, 0), pole_r, length, POLE)]
     shade_x = 0.0
     if form == "desk":  # the pole leans over to one side, the shade stays upright
-        lean = rng.uniform(0.3, 0.6)
-        pole = rotated([pole], (0, base_y, 0), -lean, axis=2)[0]
+        lean = rng.uniform(0.3, 0.8)
+        pole = rotated(pole, (0, base_y, 0), -lean, axis=2)
         shade_x, shade_y = length * np.sin(lean), base_y + length * np.cos(lean)
+    if form == "arc":  # the pole rises, an arm reaches over, the shade hangs from its end
+        reach = rng.uniform(0.45, 0.75)  # the shade's centre, sideways from the base's
+        top = H - pole_r  # the arm's axis
+        # hanging at mid-height beside the pole, its bottom clear of the floor by ARC_CLEARANCE
+        shade_y = max(rng.uniform(0.25, 0.5) * top, base_h + ARC_CLEARANCE + shade_h / 2)
+        arm = top - pole_r  # under the arm: where the vertical parts end
+        pole = [cylinder((0, top / 2, 0), pole_r, top + pole_r, POLE),  # the upright
+                box((reach / 2, top, 0), (reach + 2 * pole_r, 2 * pole_r, 2 * pole_r), POLE),
+                cylinder((reach, (arm + OVERLAP + shade_y) / 2, 0), pole_r, arm + OVERLAP - shade_y, POLE)]
+        shade_x = reach
     shade = _shade(rng, kind, (shade_x, shade_y, 0), shade_r, shade_h, SHADE)
-    return [base, pole, shade], f"lamp/{form}/{kind}"
+    prims = [base, *pole, shade]
+    if rng.random() < 0.5:  # desk and arc lamps reach to the left as often as to the right
+        prims = [mirrored_x(p) for p in prims]
+    return prims, f"lamp/{form}/{kind}"
 
 
 BUILDERS = {"chair": _chair, "table": _table, "lamp": _lamp}

@@ -156,3 +156,50 @@ def test_bad_inputs_raise_clear_errors():
         make_toy_set("chair", sample_resolution=20)
     with pytest.raises(ValueError, match="n_points"):
         make_toy_set("chair", n_points=16 ** 3 + 1)
+
+
+def _drawn(category, n=300, seed=0):
+    """n shapes of a category straight from its builder (before `_normalise`)."""
+    rng = np.random.default_rng(seed)
+    return [toy_data.BUILDERS[category](rng) for _ in range(n)]
+
+
+def _top(p):
+    return p.world_bounds()[1][1]
+
+
+def _bottom(p):
+    return p.world_bounds()[0][1]
+
+
+def test_parts_that_look_alike_are_kept_apart():
+    """A disc on the floor is never both: a pedestal's foot is legs, and a shelf is clear above
+    it; an arc lamp's shade hangs clear above its base, never standing beside it."""
+    TOP, LEGS, SHELF = range(3)
+    pedestal_shelves = 0
+    for prims, structure in _drawn("table"):
+        if structure == "table/shelf/pedestal":
+            pedestal_shelves += 1
+            # the foot: the legs' primitives below the column's top (a disc or a cross of bars)
+            column = max(_top(p) for p in prims if p.label == LEGS)
+            foot = max(_top(p) for p in prims if p.label == LEGS and _top(p) < column)
+            shelf = min(_bottom(p) for p in prims if p.label == SHELF)
+            assert shelf >= foot + toy_data.SHELF_CLEARANCE - 1e-9, structure
+    BASE, POLE, SHADE = range(3)
+    arcs = 0
+    for prims, structure in _drawn("lamp"):
+        if structure.startswith("lamp/arc/"):
+            arcs += 1
+            base = max(_top(p) for p in prims if p.label == BASE)
+            shade = min(_bottom(p) for p in prims if p.label == SHADE)
+            assert shade >= base + toy_data.ARC_CLEARANCE - 1e-9, structure
+    assert pedestal_shelves > 5 and arcs > 50  # both cases were really drawn
+
+
+def test_a_mirrored_primitive_is_the_mirror_image():
+    rng = np.random.default_rng(0)
+    prim = toy_data.rotated([frustum((0.2, 0.1, -0.1), 0.2, 0.08, 0.3, 0)], (0, 0, 0), 0.5, axis=2)[0]
+    points = rng.uniform(-0.5, 0.5, (5000, 3))
+    mirror = np.array([-1.0, 1.0, 1.0])
+    assert np.allclose(toy_data.mirrored_x(prim).depth(points * mirror), prim.depth(points))
+    assert (prim.depth(points) > 0).sum() > 50  # the test really probes the inside
