@@ -132,13 +132,16 @@ def reassign_unsure_points(branch: np.ndarray, best: np.ndarray, points: np.ndar
     return branch
 
 
-def segment(model, shapes, batch_size: int = LABEL_BATCH,
-            unsure_below: float | None = None) -> tuple[list, np.ndarray]:
+def segment(model, shapes, batch_size: int = LABEL_BATCH, unsure_below: float | None = None,
+            existence_gate: float | None = None) -> tuple[list, np.ndarray]:
     """Branch of every labelled surface point and the existence P_i of every shape.
 
     label(p) = argmax_i O_i(p) (Sec. 4.1), then, with `unsure_below`, the release's
-    post-processing (`reassign_unsure_points`). Returns (list of (Q_s,) int arrays, (S, N)).
-    Shapes with different point counts are padded within a batch; padding is dropped after.
+    post-processing (`reassign_unsure_points`). With `existence_gate`, a diagnostic that is
+    NOT the paper's rule (`diagnose.py`): the argmax skips the branches of a shape whose P_i
+    is below the gate (all of them stay if none passes). Returns (list of (Q_s,) int arrays,
+    (S, N)). Shapes with different point counts are padded within a batch; padding is
+    dropped after.
     """
     import torch  # the clustering above and metrics.py are numpy only
 
@@ -156,7 +159,12 @@ def segment(model, shapes, batch_size: int = LABEL_BATCH,
                 padded[k, :len(p)] = p
             voxels = shapes.voxels[start:start + batch_size].to(device)
             out = model(voxels, torch.from_numpy(padded).to(device))
-            best, branch = out.part_occupancy.max(dim=1)  # max_i and argmax_i O_i(p), (b, Q)
+            occupancy = out.part_occupancy  # O_i(p), (b, N, Q)
+            if existence_gate is not None:
+                absent = out.existence < existence_gate  # (b, N)
+                absent &= ~absent.all(dim=1, keepdim=True)  # no branch passes: keep them all
+                occupancy = occupancy.masked_fill(absent.unsqueeze(-1), -1.0)
+            best, branch = occupancy.max(dim=1)  # max_i and argmax_i O_i(p), (b, Q)
             best, branch = best.cpu().numpy(), branch.cpu().numpy()
             for k, p in enumerate(pts):
                 b = branch[k, :len(p)]
@@ -168,18 +176,40 @@ def segment(model, shapes, batch_size: int = LABEL_BATCH,
     return branches, np.concatenate(existence)
 
 
-def evaluate_model(model, shapes, protocol: str = "held-out",
-                   unsure_below: float | None = None) -> dict:
+@dataclass
+class Labelling:
+    """Every labelled point's branch and part, and how branches were turned into parts."""
+
+    branch_of_point: list  # (Q_s,) int arrays: argmax_i O_i(p)
+    existence: np.ndarray  # P_i of every shape, (S, N)
+    mapping: np.ndarray  # branch -> part, (N,)
+    method: str  # which search `assign_labels_with_method` ran
+    predicted: list  # (Q_s,) int arrays: the part of every point, mapping[branch]
+
+
+def label_parts(model, shapes, unsure_below: float | None = None,
+                existence_gate: float | None = None) -> Labelling:
+    """`segment`, then Sec. 4.1's branch -> part assignment that maximises the mIoU."""
+    branch_of_point, existence = segment(model, shapes, unsure_below=unsure_below,
+                                         existence_gate=existence_gate)
+    mapping, method = assign_labels_with_method(branch_of_point, shapes.surface_labels,
+                                                model.n_branches, len(shapes.part_names))
+    return Labelling(branch_of_point, existence, mapping, method,
+                     apply_mapping(branch_of_point, mapping))
+
+
+def evaluate_model(model, shapes, protocol: str = "held-out", unsure_below: float | None = None,
+                   existence_gate: float | None = None) -> dict:
     """Sec. 4.1's score of a trained model on labelled shapes, and Sec. 4.3's clusters.
 
     `protocol` says which shapes these are to the model: "held-out" (never seen in
     training) or "transductive" (trained on without labels, the paper's protocol).
+    `unsure_below` and `existence_gate` are passed to `segment` (both off: the paper's rule).
     """
-    branch_of_point, existence = segment(model, shapes, unsure_below=unsure_below)
+    labels = label_parts(model, shapes, unsure_below, existence_gate)
+    mapping, method, predicted, existence = (labels.mapping, labels.method, labels.predicted,
+                                             labels.existence)
     n_parts = len(shapes.part_names)
-    mapping, method = assign_labels_with_method(branch_of_point, shapes.surface_labels,
-                                                model.n_branches, n_parts)
-    predicted = apply_mapping(branch_of_point, mapping)
     per_part = per_part_iou(predicted, shapes.surface_labels, n_parts)
     groups = cluster_shapes(existence)
     result = {
@@ -239,6 +269,26 @@ def report(model, test, protocol: str, json_path: str | None = None) -> dict:
     return result
 
 
+def load_run(checkpoint: str, device: str = "cpu", data: str | None = None):
+    """A run's model, config, checkpoint dict, and its (training, test) shapes: the run's own
+    toy splits or files, or the HDF5 test file `data`. Bad input raises FileNotFoundError,
+    ValueError or ImportError with a message for the user."""
+    from checkpoints import load_checkpoint
+    from shapes import check_shape_set
+    from trainer import load_data  # late import: trainer.py imports this file
+
+    model, cfg, ckpt = load_checkpoint(checkpoint, device)
+    train, test = load_data(cfg)
+    if data:
+        from paper_data import load_hdf5_set
+        test = load_hdf5_set(data, sample_resolution=cfg.sample_resolution,
+                             voxel_resolution=cfg.voxel_resolution)
+    if test is not None:
+        check_shape_set(test, f"test data ({data or cfg.test_data or cfg.data_name()})",
+                        cfg.voxel_resolution)
+    return model, cfg, ckpt, train, test
+
+
 def main(argv=None) -> int:
     """python evaluate.py --checkpoint RUN/checkpoint.pt [--data FILE] [--json FILE]"""
     import argparse
@@ -257,20 +307,8 @@ def main(argv=None) -> int:
 
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: no CUDA device is available here")
-    from checkpoints import load_checkpoint
-    from shapes import check_shape_set
-    from trainer import load_data  # late import: trainer.py imports this file
-
     try:
-        model, cfg, ckpt = load_checkpoint(args.checkpoint, args.device)
-        train, test = load_data(cfg)
-        if args.data:
-            from paper_data import load_hdf5_set
-            test = load_hdf5_set(args.data, sample_resolution=cfg.sample_resolution,
-                                 voxel_resolution=cfg.voxel_resolution)
-        if test is not None:
-            check_shape_set(test, f"test data ({args.data or cfg.test_data or cfg.data_name()})",
-                            cfg.voxel_resolution)
+        model, cfg, ckpt, train, test = load_run(args.checkpoint, args.device, args.data)
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"evaluate.py: {' '.join(str(e).split())}", file=sys.stderr)  # one line, no traceback
         return 2

@@ -1,0 +1,122 @@
+"""Why a score is what it is: where a trained model's co-segmentation goes wrong.
+
+The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
+it the two ways that explained the toy runs of this project (README, "Reading it honestly"):
+
+1. **By structure.** The toy shapes carry a structure id (`chair/arms/4legs`,
+   `lamp/arc/cone`, ...). A structure that scores far below the others points at the data
+   (two parts that look alike, a part moved beyond what `A_i` can reach) or at a branch
+   that means different parts in different shapes.
+2. **Stray optional parts.** A part that some shapes lack (chair arms, table shelves): on
+   the shapes without it, any point labelled with it makes that part's IoU 0 for the shape
+   (the metric counts a part as 1 only when absent from both prediction and truth). This
+   counts those shapes and points, says which true parts the stray points lie on, and
+   reads the existence P_i of the part's branches there.
+
+It also prints the mIoU when the argmax ignores the branches a shape's own P_i says are
+absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's label
+rule (Sec. 4.1 takes argmax_i O_i with O_i = P_i G_i), so no score in this project uses it;
+it measures how much of the loss the stray parts cause.
+
+    python diagnose.py --checkpoint RUN/checkpoint.pt [--depth 2]
+
+Fed by: a run folder (`evaluate.load_run`), `evaluate.label_parts`, `metrics.py`.
+Shape legend: S shapes, Q labelled points of one shape, N branches, K parts.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter, defaultdict
+
+import numpy as np
+
+from evaluate import PAPER_EXISTENCE_THRESHOLD, label_parts, load_run
+from metrics import mean_iou, per_shape_part_iou
+
+
+def by_structure(iou: np.ndarray, structures: list, depth: int | None = None) -> list:
+    """Per structure id (its first `depth` fields, "/"-separated; None = all of it): the
+    number of shapes and the mean IoU of each part, from per-shape IoUs (S, K).
+    Returns [(structure, n_shapes, (K,) mean IoU)], sorted by structure."""
+    groups = defaultdict(list)
+    for s, structure in enumerate(structures):
+        groups["/".join(structure.split("/")[:depth])].append(s)
+    return [(name, len(members), iou[members].mean(axis=0))
+            for name, members in sorted(groups.items())]
+
+
+def stray_points(predicted: list, truth: list, existence: np.ndarray, mapping: np.ndarray,
+                 part: int) -> dict:
+    """On the shapes whose ground truth lacks `part`: how many have points predicted as it,
+    how many such points each, the true parts they lie on (counts, (K,)-indexed Counter),
+    and the P_i of the part's branches on those shapes (min, max)."""
+    branches = np.flatnonzero(mapping == part)  # the branches labelled `part`
+    lacking, counts, on_parts, p = 0, [], Counter(), []
+    for s, (pred, gt) in enumerate(zip(predicted, truth)):
+        pred, gt = np.asarray(pred), np.asarray(gt)
+        if (gt == part).any():
+            continue
+        lacking += 1
+        stray = pred == part
+        if stray.any():
+            counts.append(int(stray.sum()))
+            on_parts.update(gt[stray].tolist())
+            p.extend(existence[s, branches].tolist())
+    return {"shapes_lacking": lacking, "shapes_with_strays": len(counts), "counts": counts,
+            "on_parts": on_parts, "existence": (min(p), max(p)) if p else None}
+
+
+def optional_parts(truth: list, n_parts: int) -> list[int]:
+    """The parts that at least one shape lacks."""
+    return [j for j in range(n_parts) if any(not (np.asarray(gt) == j).any() for gt in truth)]
+
+
+def print_diagnosis(model, test, depth: int | None) -> None:
+    names, truth = test.part_names, test.surface_labels
+    labels = label_parts(model, test)
+    iou = per_shape_part_iou(labels.predicted, truth, len(names))  # (S, K)
+    print(f"test mIoU (the paper's rule): {iou.mean():.4f} on {len(test)} shapes")
+    if test.structures is not None:
+        print("by structure (shapes, mIoU, per part):")
+        for name, n, part_iou in by_structure(iou, test.structures, depth):
+            parts = ", ".join(f"{p} {v:.3f}" for p, v in zip(names, part_iou))
+            print(f"  {name:28s} {n:4d}  {part_iou.mean():.3f}   {parts}")
+    for j in optional_parts(truth, len(names)):
+        found = stray_points(labels.predicted, truth, labels.existence, labels.mapping, j)
+        print(f"optional part {names[j]!r}: {found['shapes_with_strays']} of the "
+              f"{found['shapes_lacking']} shapes without it have points labelled {names[j]!r}",
+              end="")
+        if found["counts"]:
+            where = ", ".join(f"{names[k]} {c}" for k, c in found["on_parts"].most_common())
+            low, high = found["existence"]
+            print(f" ({min(found['counts'])} to {max(found['counts'])} points each; they lie "
+                  f"on: {where}); P_i of its branches there: {low:.2f} to {high:.2f}")
+        else:
+            print()
+    gated = label_parts(model, test, existence_gate=PAPER_EXISTENCE_THRESHOLD)
+    print(f"mIoU if the argmax ignored branches with P_i < {PAPER_EXISTENCE_THRESHOLD} "
+          f"(a diagnostic, not the paper's rule): "
+          f"{mean_iou(gated.predicted, truth, len(names)):.4f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Where a trained DAE-Net's segmentation goes wrong.")
+    ap.add_argument("--checkpoint", required=True, help="RUN/checkpoint.pt written by trainer.py")
+    ap.add_argument("--data", default=None, help="a BAE-Net HDF5 test file (default: the run's)")
+    ap.add_argument("--depth", type=int, default=None,
+                    help="group structure ids by their first DEPTH fields (default: all)")
+    args = ap.parse_args(argv)
+    try:
+        model, _, _, _, test = load_run(args.checkpoint, data=args.data)
+        if test is None or test.surface_labels is None:
+            raise ValueError("the run has no labelled test shapes to diagnose")
+    except (FileNotFoundError, ValueError, ImportError) as e:
+        print(f"diagnose.py: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    print_diagnosis(model, test, args.depth)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

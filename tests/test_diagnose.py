@@ -1,0 +1,72 @@
+"""diagnose.py: scores by structure, stray optional parts, and its command line."""
+import numpy as np
+import pytest
+
+import diagnose
+import trainer
+
+
+def test_by_structure_groups_by_the_id_prefix():
+    iou = np.array([[1.0, 0.0], [0.5, 0.5], [0.0, 1.0]])  # (S=3, K=2)
+    structures = ["chair/arms/4legs", "chair/arms/pedestal", "chair/noarms/4legs"]
+    rows = diagnose.by_structure(iou, structures, depth=2)
+    assert [(name, n) for name, n, _ in rows] == [("chair/arms", 2), ("chair/noarms", 1)]
+    assert np.allclose(rows[0][2], [0.75, 0.25]) and np.allclose(rows[1][2], [0.0, 1.0])
+    assert [name for name, _, _ in diagnose.by_structure(iou, structures)] == structures
+
+
+def test_stray_points_are_counted_on_the_shapes_that_lack_the_part():
+    # parts 0 seat, 1 arms; branches 0, 1 -> seat, branch 2 -> arms
+    mapping = np.array([0, 0, 1])
+    truth = [np.array([0, 0, 1]), np.array([0, 0, 0, 0]), np.array([0, 0])]
+    predicted = [np.array([0, 1, 1]),  # has arms: its arms points are not strays
+                 np.array([0, 1, 1, 0]),  # no arms, 2 stray points, both on the seat
+                 np.array([0, 0])]  # no arms, none predicted
+    existence = np.array([[1, 1, 0.9], [1, 1, 0.3], [1, 1, 0.1]])  # (S, N)
+    found = diagnose.stray_points(predicted, truth, existence, mapping, part=1)
+    assert found["shapes_lacking"] == 2 and found["shapes_with_strays"] == 1
+    assert found["counts"] == [2] and found["on_parts"] == {0: 2}
+    assert found["existence"] == (0.3, 0.3)  # the arms branch's P_i on that one shape
+    assert diagnose.optional_parts(truth, 2) == [1]
+
+
+def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, capsys):
+    args = ["--eras", "1", "--iters-per-era", "2", "--n-train", "8", "--n-test", "6",
+            "--branches", "4", "--hidden", "8", "--encoder-width", "2", "--batch-size", "4",
+            "--points-per-shape", "64", "--iou-points-per-shape", "128", "--minutes", "none",
+            "--no-figures", "--out", str(tmp_path), "--device", "cpu"]
+    assert trainer.main(args) == 0
+    capsys.readouterr()
+    assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--depth", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "by structure" in out and "chair/" in out and "optional part 'arms'" in out
+    assert "not the paper's rule" in out
+    assert diagnose.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("diagnose.py:") and len(err.splitlines()) == 1
+
+
+def test_the_existence_gate_skips_absent_branches_only():
+    import math
+
+    import torch
+
+    from branches import DAENet
+    from evaluate import segment
+    from toy_data import make_toy_set
+
+    torch.manual_seed(0)
+    shapes = make_toy_set("chair", "test", n_shapes=3, n_surface=32, base_resolution=32)
+    model = DAENet(n_branches=3, resolution=16, encoder_width=2, hidden=8)
+    with torch.no_grad():
+        # P = (1, 0.4, ~0) for every shape: P_i = sigmoid(bias - 8) (encoder.py)
+        model.encoder.existence_head.weight.zero_()
+        model.encoder.existence_head.bias.copy_(torch.tensor([30.0, 8 + math.log(0.4 / 0.6), -20.0]))
+        model.branches.template.biases[-1][1].fill_(20.0)  # G_1 = 1 everywhere: O_1 = 0.4
+    plain, existence = segment(model, shapes)
+    gated, _ = segment(model, shapes, existence_gate=0.5)
+    assert np.allclose(existence[:, 1], 0.4, atol=1e-5)
+    assert sum((p == 1).sum() for p in plain) > 0  # branch 1 wins where G_0 < 0.4 ...
+    assert all((g == 0).all() for g in gated)  # ... unless P_1 = 0.4 < 0.5 removes it
+    everything, _ = segment(model, shapes, existence_gate=1.5)  # no branch passes: none removed
+    assert all((e == p).all() for e, p in zip(everything, plain))
