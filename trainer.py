@@ -370,7 +370,7 @@ class Trainer:
             done = self.era - first_era
             per_era = elapsed / done if done else 0.0
             if cfg.minutes is not None and done and elapsed + per_era > 60 * cfg.minutes:
-                print(f"stopping after era {self.era - 1}: another era would pass the "
+                print(f"stopping after era {self.era}: another era would pass the "  # 1-based, as above
                       f"{cfg.minutes:g}-minute budget", flush=True)
                 break
             r = self.run_era()

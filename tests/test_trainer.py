@@ -123,6 +123,14 @@ def test_a_second_run_never_replaces_the_first_unless_asked(tmp_path, capsys):
     assert json.loads((tmp_path / "config.json").read_text())["seed"] == 1
 
 
+def test_the_time_budget_stops_at_an_era_boundary_and_says_which(tmp_path, tiny_data, capsys):
+    t = tiny_trainer(tmp_path, tiny_data, eras=3, minutes=1e-6)  # any era passes this budget
+    t.fit()
+    out = capsys.readouterr().out
+    assert t.era == 1 and len(t.history) == 1  # the first era always runs
+    assert "era 1/3" in out and "stopping after era 1: another era would pass" in out
+
+
 def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
