@@ -126,11 +126,40 @@ def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
     return result
 
 
+# How often the default run's /proc/<pid>/status is read for its memory high-water mark.
+RSS_POLL_SECONDS = 0.5
+
+
+def high_water_mb(pid: int) -> float | None:
+    """VmHWM of a live process (Linux: the peak resident memory of its own image, in MB);
+    None where /proc is not there or the process has gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024  # kB -> MB
+    except OSError:
+        pass
+    return None
+
+
 def default_run(out_dir: str) -> dict:
-    """Peak memory and the quality clock of the default `python trainer.py`, in a child process."""
+    """Peak memory and the quality clock of the default `python trainer.py`, in a child process.
+
+    The peak is the child's own VmHWM, read while it runs. Not getrusage(RUSAGE_CHILDREN):
+    Linux carries the parent's high-water mark across fork and exec into the child's
+    ru_maxrss, so after the paper-sized step above it reported 3.9 GB for a run that peaks
+    below 1 GB. Without /proc (not Linux) that overestimate is the fallback."""
     cmd = [sys.executable, "trainer.py", "--out", out_dir, "--no-figures"]
-    subprocess.run(cmd, check=True, cwd=os.path.dirname(os.path.abspath(__file__)))
-    peak_rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # Linux: KiB
+    child = subprocess.Popen(cmd, cwd=os.path.dirname(os.path.abspath(__file__)))
+    peak_rss_mb = None
+    while child.poll() is None:
+        peak_rss_mb = max(filter(None, [peak_rss_mb, high_water_mb(child.pid)]), default=None)
+        time.sleep(RSS_POLL_SECONDS)
+    if child.returncode:
+        raise subprocess.CalledProcessError(child.returncode, cmd)
+    if peak_rss_mb is None:
+        peak_rss_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # KiB
     with open(os.path.join(out_dir, "history.json")) as f:
         history = json.load(f)
     reached = [r for r in history if r.get("test_miou", 0.0) >= TARGET_MIOU]

@@ -21,3 +21,21 @@ def test_flop_count_of_a_known_step_matches_hand_count():
     # one (4 x 8) @ (8 x 2) matmul forward: 2 * 4 * 8 * 2 = 128 FLOP; backward of both operands 256
     a, b = torch.randn(4, 8, requires_grad=True), torch.randn(8, 2, requires_grad=True)
     assert bench.step_flops(lambda: (a @ b).sum().backward()) == 128 + 256
+
+
+def test_high_water_mark_of_a_live_and_a_gone_process():
+    """A child that holds 200 MB reads about 200 MB, whatever this (possibly much larger)
+    test process holds; once it has exited there is no reading and no error."""
+    import subprocess
+    import sys
+
+    hold = "b = bytearray(200 * 2**20); print('ready', flush=True); input()"
+    child = subprocess.Popen([sys.executable, "-c", hold], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "ready"
+    peak = bench.high_water_mb(child.pid)
+    child.communicate("\n")
+    if peak is None:  # no /proc here (not Linux): nothing to compare
+        return
+    assert 190 < peak < 600, peak
+    assert bench.high_water_mb(child.pid) is None
