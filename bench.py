@@ -153,8 +153,8 @@ def default_run(out_dir: str) -> dict:
     cmd = [sys.executable, "trainer.py", "--out", out_dir, "--no-figures"]
     child = subprocess.Popen(cmd, cwd=os.path.dirname(os.path.abspath(__file__)))
     peak_rss_mb = None
-    while child.poll() is None:
-        peak_rss_mb = max(filter(None, [peak_rss_mb, high_water_mb(child.pid)]), default=None)
+    while child.poll() is None:  # VmHWM only grows: the last reading is the peak so far
+        peak_rss_mb = high_water_mb(child.pid) or peak_rss_mb
         time.sleep(RSS_POLL_SECONDS)
     if child.returncode:
         raise subprocess.CalledProcessError(child.returncode, cmd)

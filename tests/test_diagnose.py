@@ -4,6 +4,7 @@ import pytest
 
 import diagnose
 import trainer
+from test_trainer import tiny_args
 
 
 def test_by_structure_groups_by_the_id_prefix():
@@ -31,11 +32,7 @@ def test_stray_points_are_counted_on_the_shapes_that_lack_the_part():
 
 
 def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, capsys):
-    args = ["--eras", "1", "--iters-per-era", "2", "--n-train", "8", "--n-test", "6",
-            "--branches", "4", "--hidden", "8", "--encoder-width", "2", "--batch-size", "4",
-            "--points-per-shape", "64", "--iou-points-per-shape", "128", "--minutes", "none",
-            "--no-figures", "--out", str(tmp_path), "--device", "cpu"]
-    assert trainer.main(args) == 0
+    assert trainer.main(tiny_args(tmp_path, n_test=6)) == 0
     capsys.readouterr()
     assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--depth", "2"]) == 0
     out = capsys.readouterr().out

@@ -21,6 +21,13 @@ def tiny_data():
     return train, test
 
 
+def tiny_args(out, **kw) -> list[str]:
+    """trainer.py's command line for the TINY config (fields in `kw` override it)."""
+    cfg = {**TINY, "eras": 1, **kw}
+    return [a for k, v in cfg.items() for a in (trainer.option(k), "none" if v is None else str(v))] + [
+        "--no-figures", "--out", str(out), "--device", "cpu"]
+
+
 def tiny_trainer(tmp_path, data, **kw):
     cfg = TrainConfig(**{**TINY, **kw}, out=str(tmp_path), device="cpu")
     return Trainer(cfg, *data)
@@ -109,8 +116,7 @@ def test_main_writes_the_run_folder_and_resumes(tmp_path, capsys):
 
 
 def test_a_second_run_never_replaces_the_first_unless_asked(tmp_path, capsys):
-    args = [a for k, v in TINY.items() if v is not None for a in (trainer.option(k), str(v))] + [
-        "--minutes", "none", "--eras", "1", "--no-figures", "--out", str(tmp_path), "--device", "cpu"]
+    args = tiny_args(tmp_path)
     assert trainer.main(args) == 0
     first = (tmp_path / "checkpoint.pt").read_bytes()
     capsys.readouterr()
