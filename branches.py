@@ -37,7 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from encoder import Z_DIM, Encoder, EncoderOutput
+from encoder import Z_DIM, Encoder, EncoderOutput, identity_affine
 
 DEFORMER_SLOPE = 0.02  # NOTE(official code): D_i uses leaky ReLU with slope 0.02
 TEMPLATE_SLOPE = 0.0  # NOTE(official code): G_i uses plain ReLU
@@ -66,6 +66,7 @@ class BranchOutput:
     offsets: torch.Tensor  # dp_i^local = D_i(p_i^local, Z_i), (B, N, P, 3); zeros without D
     p_local: torch.Tensor  # p_i^local = A_i p' (= p without A_i, the base model), (B, N, P, 3)
     existence: torch.Tensor  # P_i, (B, N)
+    affine_offset: torch.Tensor | None = None  # A_i - [I | 0], (B, N, 3, 4); None without A_i
 
 
 class BranchMLP(nn.Module):
@@ -193,6 +194,8 @@ class Branches(nn.Module):
             offsets=offsets.transpose(0, 1),  # (B, N, P, 3)
             p_local=p_local.transpose(0, 1),  # (B, N, P, 3)
             existence=code.existence,
+            affine_offset=code.affine - identity_affine(points.device, points.dtype)
+            if self.use_affine else None,
         )
 
 

@@ -6,12 +6,15 @@ occupancies V[p]. Consumed by: `trainer.py`.
 Equations are numbered as the paper's `align` blocks appear (Eq. 1 is the transforming
 auto-encoder of the related work). Called with their default arguments these functions
 compute the paper's equations exactly. The authors' released code differs in three places
-(../shared/OFFICIAL_NOTES.md); each is a named option, off by default:
+(../shared/OFFICIAL_NOTES.md), and has one more term that it leaves at weight 0; each is a
+named option, off by default:
 
 - `outside_clamp`: outside points are penalised only above a floor (release: 0.1);
 - `deform_weight`: offsets are weighted by the detached template occupancy G_i, so the
   deformation of empty space is not penalised;
-- `era_warmup_weight`: a per-era ramp of the regularisers from 0.001x to 1x.
+- `era_warmup_weight`: a per-era ramp of the regularisers from 0.001x to 1x;
+- `affine_loss`: the mean square of A_i - [I | 0], which keeps every part near its
+  template's own place (weight `affine_weight`, 0 in the paper and by default in the release).
 
 Shape legend: B shapes, N branches, P points.
 """
@@ -65,6 +68,18 @@ def deform_loss(offsets: torch.Tensor, weight: torch.Tensor | None = None) -> to
     return (offsets ** 2).sum(dim=-1).mean()
 
 
+def affine_loss(affine_offset: torch.Tensor) -> torch.Tensor:
+    """affine_offset A_i - [I | 0]: (B, N, 3, 4), each entry in [-0.5, 0.5] (encoder.py).
+
+    NOTE(official code): the release has this term with weight 0; it is not in the paper.
+    Weighted, it makes moving or stretching a template cost something, so a branch tends to
+    stay the part that sits where its template does instead of, say, being an armrest in one
+    chair and the legs below it in the next.
+    """
+    # L_affine = E_V E_i mean_jk (A_i - [I | 0])_jk^2
+    return (affine_offset ** 2).mean()
+
+
 def sparsity_loss(existence: torch.Tensor) -> torch.Tensor:
     """existence P_i: (B, N) for the B shapes of the mini-batch S."""
     fraction = existence.mean(dim=0)  # E_{V in S} P_i^V, what fraction of S has part i, (N,)
@@ -86,12 +101,15 @@ def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
                offsets: torch.Tensor, existence: torch.Tensor, *, gamma: float,
                alpha: float = ALPHA, beta: float = BETA, outside_clamp: float | None = None,
                deform_weight: torch.Tensor | None = None, regulariser_scale: float = 1.0,
-               sum_weight: float = SUM_WEIGHT) -> tuple[torch.Tensor, dict[str, float]]:
+               sum_weight: float = SUM_WEIGHT, affine_offset: torch.Tensor | None = None,
+               affine_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     """Eq. 6 and its terms (as floats, for logging).
 
     `regulariser_scale` multiplies beta and gamma (1 = the paper; `era_warmup_weight` gives
     the release's ramp). `sum_weight` multiplies L_recon^sum (1 = Eq. 6; 0 = the ablation's
-    B_M). All terms are still computed and logged whatever their weight.
+    B_M). All terms are still computed and logged whatever their weight; `affine_offset`
+    (A_i - [I | 0], none in a model without A_i) adds the release's `affine_loss` term,
+    weighted by `affine_weight` (0 = the paper) and scaled like beta and gamma.
     """
     terms = {
         "recon_sum": recon_sum_loss(o_sum, target, outside_clamp),
@@ -99,8 +117,12 @@ def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
         "deform": deform_loss(offsets, deform_weight),
         "sparse": sparsity_loss(existence),
     }
+    if affine_offset is not None:
+        terms["affine"] = affine_loss(affine_offset)
     # Eq. (6): L = L_recon^sum + alpha L_recon^max + beta L_deform + gamma L_sparse
     # (L_recon^sum weighted by sum_weight, 1 in Eq. 6, so B_M can switch it off)
-    loss = (sum_weight * terms["recon_sum"] + alpha * terms["recon_max"]
-            + regulariser_scale * (beta * terms["deform"] + gamma * terms["sparse"]))
+    regularisers = beta * terms["deform"] + gamma * terms["sparse"]
+    if affine_offset is not None:  # NOTE(official code): the release's weight-0 affine term
+        regularisers = regularisers + affine_weight * terms["affine"]
+    loss = sum_weight * terms["recon_sum"] + alpha * terms["recon_max"] + regulariser_scale * regularisers
     return loss, {name: float(value.detach()) for name, value in terms.items()}

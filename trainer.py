@@ -82,6 +82,7 @@ class TrainConfig:
     outside_clamp: float | None = None  # release: 0.1 (losses.py); None = the paper's plain squared error
     mask_offsets: bool = False  # release: True, offsets weighted by the detached G_i in L_deform
     warmup: bool = True  # release: regularisers ramp 0.001x -> 1x within each era (losses.era_warmup_weight)
+    affine_weight: float = 0.0  # weight of the release's affine term (losses.affine_loss); paper and release: 0
     # --- optimisation and the training scheme (Section 3.3-3.4) ---
     iters_per_era: int = 1000  # M; paper: 125,000
     eras: int = 8  # K; paper: 2N = 32
@@ -116,7 +117,7 @@ class TrainConfig:
         for name in ["seed", "data_seed", "log_every", "threads"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
-        for name in ["gamma", "alpha", "beta", "sum_weight"]:
+        for name in ["gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
             value = getattr(self, name)
             if not 0 <= value < math.inf:  # `not` so that nan is refused too
                 raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")
@@ -296,7 +297,7 @@ class Trainer:
             model.revive(i)
             self.ages[i] = 0
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)  # a fresh Adam per era (release)
-        sums = {"loss": 0.0, "recon_sum": 0.0, "recon_max": 0.0, "deform": 0.0, "sparse": 0.0}
+        sums: dict[str, float] = {}  # per term of Eq. 6 (and the affine term when A_i exists)
         for k in range(cfg.iters_per_era):
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
                 raise Interrupted(f"stopped by Ctrl-C before step {k + 1} of era {self.era + 1}")
@@ -307,7 +308,8 @@ class Trainer:
                 out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=cfg.gamma,
                 alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp,
                 deform_weight=out.template_occupancy if cfg.mask_offsets else None,
-                regulariser_scale=scale, sum_weight=cfg.sum_weight)
+                regulariser_scale=scale, sum_weight=cfg.sum_weight,
+                affine_offset=out.affine_offset, affine_weight=cfg.affine_weight)
             loss_value = loss.item()  # one sync per step, needed for the era's mean anyway
             if not math.isfinite(loss_value):
                 raise FloatingPointError(self._not_finite_message(k, loss_value, terms))
@@ -316,7 +318,7 @@ class Trainer:
             optimizer.step()
             self.step += 1
             for name, value in [("loss", loss_value), *terms.items()]:
-                sums[name] += value
+                sums[name] = sums.get(name, 0.0) + value
             if cfg.log_every and self.step % cfg.log_every == 0:
                 print(f"  step {self.step}: loss {loss_value:.5f}", flush=True)
         losses = {name: value / cfg.iters_per_era for name, value in sums.items()}

@@ -2,7 +2,7 @@
 import pytest
 import torch
 
-from losses import (deform_loss, era_warmup_weight, recon_max_loss, recon_sum_loss,
+from losses import (affine_loss, deform_loss, era_warmup_weight, recon_max_loss, recon_sum_loss,
                     sparsity_loss, total_loss)
 
 
@@ -74,3 +74,25 @@ def test_era_warmup_ramps_from_a_thousandth_to_one():
     assert era_warmup_weight(999, 1000) == pytest.approx(1.0)
     # stage 3 of 0..9: 0.001 ** (1 - 3/9) = 0.01
     assert era_warmup_weight(350, 1000) == pytest.approx(0.01)
+
+
+def test_affine_loss_is_the_mean_square_of_the_offset_from_the_identity():
+    # (B=1, N=2, 3, 4): branch 0 is the identity (offset 0); branch 1 translates x by 0.5 and
+    # scales y by 1 - 0.25: squares .25 + .0625 over 24 entries
+    offset = torch.zeros(1, 2, 3, 4)
+    offset[0, 1, 0, 3], offset[0, 1, 1, 1] = 0.5, -0.25
+    assert affine_loss(offset).item() == pytest.approx(0.3125 / 24)
+
+
+def test_total_loss_adds_the_affine_term_only_when_weighted():
+    o_sum, o_max, target = t([[0.5, 1.5]]), t([[0.5, 1.0]]), t([[1, 1]])
+    offsets, existence = torch.zeros(1, 1, 2, 3), t([[0.5]])
+    affine_offset = torch.full((1, 1, 3, 4), 0.5)  # L_affine = 0.25
+    plain, _ = total_loss(o_sum, o_max, target, offsets, existence, gamma=0.02)
+    logged, terms = total_loss(o_sum, o_max, target, offsets, existence, gamma=0.02,
+                               affine_offset=affine_offset)
+    assert logged.item() == plain.item() and terms["affine"] == pytest.approx(0.25)
+    weighted, _ = total_loss(o_sum, o_max, target, offsets, existence, gamma=0.02,
+                             affine_offset=affine_offset, affine_weight=2.0, regulariser_scale=0.5)
+    # the warm-up scales it like beta and gamma: 0.5 * (0.02 * -0.25 + 2 * 0.25) on top of the recon
+    assert weighted.item() == pytest.approx(0.25 + 0.0125 + 0.5 * (-0.005 + 0.5))

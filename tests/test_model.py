@@ -53,6 +53,7 @@ def test_identity_affine_and_zero_offsets_give_the_template():
     code.existence = torch.ones(2, N)
     out = br(points, code, deform=False)  # affine-only model: dp = 0
     assert out.offsets.abs().max() == 0
+    assert out.affine_offset.abs().max() == 0  # A_i - [I | 0], what losses.affine_loss weighs
     # G_i queried directly at the same points, in the same (N, B*P, 3) layout
     direct = br.templates(points.reshape(1, 14, 3).expand(N, -1, -1).contiguous())
     direct = direct.view(N, 2, 7).transpose(0, 1)  # (B, N, P)
