@@ -66,7 +66,10 @@ class TrainConfig:
     points_per_shape: int = 512  # query points per shape per step; paper release: 2,048 at 32^3
     transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
     # --- network ---
-    branches: int = 8  # N; paper: 16 (8 for categories with few parts)
+    # N; paper: 16 (8 for categories with few parts). 12 segments the toy chairs and tables
+    # clearly better than 8 within the time budget (README, "What was tried"); 16 is slower
+    # per step and was not better after as many steps.
+    branches: int = 12
     hidden: int = 32  # hidden width of D_i and G_i; paper release: 64
     encoder_width: int = 8  # ef, the encoder's first channel count; paper release: 16
     deform: bool = True  # use the deformers D_i (False = the ablation's affine-only T)
