@@ -117,12 +117,11 @@ def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
         "deform": deform_loss(offsets, deform_weight),
         "sparse": sparsity_loss(existence),
     }
-    if affine_offset is not None:
-        terms["affine"] = affine_loss(affine_offset)
     # Eq. (6): L = L_recon^sum + alpha L_recon^max + beta L_deform + gamma L_sparse
     # (L_recon^sum weighted by sum_weight, 1 in Eq. 6, so B_M can switch it off)
     regularisers = beta * terms["deform"] + gamma * terms["sparse"]
     if affine_offset is not None:  # NOTE(official code): the release's weight-0 affine term
+        terms["affine"] = affine_loss(affine_offset)
         regularisers = regularisers + affine_weight * terms["affine"]
     loss = sum_weight * terms["recon_sum"] + alpha * terms["recon_max"] + regulariser_scale * regularisers
     return loss, {name: float(value.detach()) for name, value in terms.items()}
