@@ -26,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 
 import torch
 from torch.nn import functional as F
@@ -51,8 +52,8 @@ def best_seconds(fn, repeats: int, warmup: int = 1) -> float:
     return min(times)
 
 
-def matmul_peak_gflops(repeats: int = 5) -> float:
-    a, b = torch.randn(PEAK_MATRIX, PEAK_MATRIX), torch.randn(PEAK_MATRIX, PEAK_MATRIX)
+def matmul_peak_gflops(repeats: int = 5, dtype=torch.float32) -> float:
+    a, b = (torch.randn(PEAK_MATRIX, PEAK_MATRIX, dtype=dtype) for _ in range(2))
     return 2 * PEAK_MATRIX ** 3 / best_seconds(lambda: torch.matmul(a, b), repeats) / 1e9
 
 
@@ -88,17 +89,22 @@ def loop_forward(model: DAENet, voxels, points):
 def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     voxels, points, values = batch
+    # the forward pass as trainer.Trainer.step_precision runs it
+    precision = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)
 
     def step():
-        if loop:
-            o_sum, o_max, offsets, existence = loop_forward(model, voxels, points)
-        else:
-            out = model(voxels, points)
-            o_sum, o_max, offsets, existence = out.o_sum, out.o_max, out.offsets, out.existence
+        with precision():
+            o_sum, o_max, offsets, existence = forward(loop)
         loss, _ = total_loss(o_sum, o_max, values, offsets, existence, gamma=cfg.gamma)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+
+    def forward(loop):
+        if loop:
+            return loop_forward(model, voxels, points)
+        out = model(voxels, points)
+        return out.o_sum, out.o_max, out.offsets, out.existence
     return step
 
 
@@ -176,18 +182,30 @@ def main(argv=None) -> int:
     torch.set_flush_denormal(True)  # as trainer.py does
     repeats = 3 if args.quick else 10
     peak = matmul_peak_gflops()
+    peak_bf16 = matmul_peak_gflops(dtype=torch.bfloat16)  # AMX / AVX512-BF16 where the CPU has it
     toy = TrainConfig()
     paper = TrainConfig(**{k: v for k, v in PAPER_SETTINGS.items() if k != "minutes"})
-    print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s", flush=True)
-    results = {"threads": torch.get_num_threads(), "matmul_peak_gflops": peak}
+    print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s "
+          f"(bfloat16: {peak_bf16:.1f})", flush=True)
+    results = {"threads": torch.get_num_threads(), "matmul_peak_gflops": peak,
+               "matmul_peak_gflops_bf16": peak_bf16}
+    # Each configuration in both precisions (trainer.py --bf16 / --no-bf16); a bf16 step's
+    # fraction is of the bf16 peak, with its fraction of the float32 peak beside it.
+    runs = []
     for name, cfg in (("toy", toy), ("paper", paper)):
-        slow = name == "paper"  # seconds a step: one timed step after the counted one
-        r = measure_config(cfg, peak, 1 if slow else repeats, with_loop=not slow, warmup=0 if slow else 2)
+        runs += [(name, cfg), (f"{name}_{'fp32' if cfg.bf16 else 'bf16'}", replace(cfg, bf16=not cfg.bf16))]
+    for name, cfg in runs:
+        slow = name.startswith("paper")  # seconds a step: one timed step after the counted one
+        r = measure_config(cfg, peak_bf16 if cfg.bf16 else peak, 1 if slow else repeats,
+                           with_loop=name == "toy", warmup=0 if slow else 2)
+        r["fp32_peak_fraction"] = r["gflops"] / peak
         results[name] = r
-        print(f"{name:5s} N={cfg.branches} B={cfg.batch_size} P={cfg.points_per_shape} "
-              f"R={cfg.voxel_resolution} H={cfg.hidden}: {r['step_ms']:.1f} ms/step, "
+        print(f"{name:10s} N={cfg.branches} B={cfg.batch_size} P={cfg.points_per_shape} "
+              f"R={cfg.voxel_resolution} H={cfg.hidden} {'bf16' if cfg.bf16 else 'fp32'}: "
+              f"{r['step_ms']:.1f} ms/step, "
               f"{r['steps_per_s']:.2f} steps/s, {r['gflop_per_step']:.2f} GFLOP/step, "
-              f"{r['gflops']:.1f} GFLOP/s = {100 * r['peak_fraction']:.1f}% of peak, "
+              f"{r['gflops']:.1f} GFLOP/s = {100 * r['peak_fraction']:.1f}% of "
+              f"{'the bf16' if cfg.bf16 else 'the'} peak, "
               f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s", flush=True)
     results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "

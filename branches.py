@@ -87,18 +87,31 @@ class BranchMLP(nn.Module):
         """x (N, M, in) -> (N, M, out); shape_bias (N, B, H) is added after the first layer to
         every point of its shape (M = B * P), which is how a per-shape code conditions D_i."""
         last = len(self.weights) - 1
+        N, M, _ = x.shape
         for k, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b.unsqueeze(1), x, w)  # (N, M, out_k)
-            # In place from here on: x is a fresh tensor that baddbmm's backward does not
-            # need, so the shape bias and the activation reuse its memory instead of
-            # allocating two more (N, M, H) tensors per layer (a step is memory-bound there).
             if k == 0 and shape_bias is not None:
-                N, M, H = x.shape
-                B = shape_bias.shape[1]
-                x.view(N, B, M // B, H).add_(shape_bias.unsqueeze(2))  # (N, B, P, H) += (N, B, 1, H)
+                x = self.first_layer_with_shape_bias(x, w, b, shape_bias)  # (N*B, P, out_0)
+            else:
+                x = torch.baddbmm(b.unsqueeze(1), x, w)  # (N, M, out_k)
+            # In place: x is a fresh tensor (not a view: an in-place op on a view makes
+            # autograd copy the whole gradient) that baddbmm's backward does not need, so the
+            # activation reuses its memory instead of allocating another (N, M, H) tensor per
+            # layer (a step is memory-bound there).
             if k < last:
                 x = F.leaky_relu(x, self.slope, inplace=True) if self.slope else F.relu(x, inplace=True)
+            x = x.view(N, M, -1)
         return x
+
+    @staticmethod
+    def first_layer_with_shape_bias(x, w, b, shape_bias):
+        """x W_0[i] + b_0[i] + shape_bias[i, shape], as one baddbmm over the N * B (branch,
+        shape) pairs: the per-shape bias rides in baddbmm's bias argument, so no (N, M, H)
+        tensor is added to afterwards. Returns (N * B, P, H), not yet viewed as (N, M, H)."""
+        N, M, _ = x.shape
+        B, H = shape_bias.shape[1], w.shape[2]
+        bias = (b.unsqueeze(1) + shape_bias).reshape(N * B, 1, H)  # (N*B, 1, H)
+        weight = w.unsqueeze(1).expand(N, B, *w.shape[1:]).reshape(N * B, *w.shape[1:])  # small
+        return torch.baddbmm(bias, x.reshape(N * B, M // B, -1), weight)  # (N*B, P, H)
 
 
 class Branches(nn.Module):

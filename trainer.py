@@ -91,6 +91,10 @@ class TrainConfig:
     eras: int = 8  # K; paper: 2N = 32
     minutes: float | None = 9.5  # wall-clock cap, checked at era boundaries; None = no cap
     batch_size: int = 16  # shapes per step; paper: 16
+    # bfloat16 autocast for the training step's forward pass (matmuls and activations in
+    # bfloat16, weights, Adam and the losses' sums in float32). Only pays on CPUs with
+    # AVX512-BF16/AMX (`bench.py` says); the era-end IoU and every score stay float32.
+    bf16: bool = False
     lr: float = 1e-3  # Adam learning rate; paper: 2e-4 (a fresh Adam each era, as the release)
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
@@ -305,7 +309,8 @@ class Trainer:
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
                 raise Interrupted(f"stopped by Ctrl-C before step {k + 1} of era {self.era + 1}")
             V, p, target = sample_batch(*self.tensors, cfg.batch_size, cfg.points_per_shape, self.gen)
-            out = model(V, p)
+            with self.step_precision():
+                out = model(V, p)
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0
             loss, terms = total_loss(
                 out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=cfg.gamma,
@@ -346,6 +351,12 @@ class Trainer:
         self.history.append(record)
         self.era += 1
         return record
+
+    def step_precision(self):
+        """The forward pass of a training step: bfloat16 autocast with `bf16`, else float32."""
+        if not self.cfg.bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.cfg.device.split(":")[0], dtype=torch.bfloat16)
 
     def _kept_note(self) -> str:
         saved = f"of era {self.era} is left as it was" if self.era else "was not written (no era finished)"

@@ -179,3 +179,15 @@ def test_paper_flag_sets_the_papers_settings():
     assert cfg.gamma == 0.01 and cfg.outside_clamp == 0.1
     cfg, _ = trainer.parse_args(["--paper", "--branches", "8", "--device", "cpu"])
     assert cfg.branches == 8 and cfg.eras == 32  # explicit options still win
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_bf16_runs_the_forward_pass_in_bfloat16_and_keeps_float32_weights(tmp_path, tiny_data, bf16):
+    t = tiny_trainer(tmp_path, tiny_data, bf16=bf16)
+    V, p, _ = trainer.sample_batch(*t.tensors, 2, 16, torch.Generator().manual_seed(0))
+    with t.step_precision():
+        out = t.model(V, p)
+    assert out.o_sum.dtype == (torch.bfloat16 if bf16 else torch.float32)
+    record = t.run_era()
+    assert all(v.dtype == torch.float32 for v in t.model.state_dict().values() if v.is_floating_point())
+    assert all(torch.isfinite(torch.tensor(v)) for v in record["losses"].values())
