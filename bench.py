@@ -191,9 +191,12 @@ def main(argv=None) -> int:
                "matmul_peak_gflops_bf16": peak_bf16}
     # Each configuration in both precisions (trainer.py --bf16 / --no-bf16); a bf16 step's
     # fraction is of the bf16 peak, with its fraction of the float32 peak beside it.
-    runs = []
-    for name, cfg in (("toy", toy), ("paper", paper)):
-        runs += [(name, cfg), (f"{name}_{'fp32' if cfg.bf16 else 'bf16'}", replace(cfg, bf16=not cfg.bf16))]
+    other = "fp32" if toy.bf16 else "bf16"
+    runs = [("toy", toy), (f"toy_{other}", replace(toy, bf16=not toy.bf16)), ("paper", paper),
+            (f"paper_{other}", replace(paper, bf16=not paper.bf16))]
+    if args.quick:  # the paper's step takes seconds: only its default precision
+        runs.pop()
+        results[f"paper_{other}"] = None
     for name, cfg in runs:
         slow = name.startswith("paper")  # seconds a step: one timed step after the counted one
         r = measure_config(cfg, peak_bf16 if cfg.bf16 else peak, 1 if slow else repeats,

@@ -135,7 +135,7 @@ RESUME_KEYS = ("era", "step", "ages", "kept_iou", "existence_rate", "history", "
 def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig, dict]:
     """(model with the last kept era's weights, its config, the whole checkpoint dict).
     A missing file raises FileNotFoundError; anything else wrong with it a one-line ValueError."""
-    from trainer import TrainConfig, build_model  # late import: trainer.py imports this file
+    from trainer import BEFORE_FIELD_EXISTED, TrainConfig, build_model  # late: trainer.py imports this file
 
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path}")
@@ -150,7 +150,7 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig
     unknown = sorted(set(ckpt["config"]) - {f.name for f in fields(TrainConfig)})
     if unknown:
         raise ValueError(f"{path}: its config has fields this trainer.py does not know: {unknown}")
-    cfg = TrainConfig(**{**ckpt["config"], "device": device})
+    cfg = TrainConfig(**{**BEFORE_FIELD_EXISTED, **ckpt["config"], "device": device})
     model = build_model(cfg).to(device)
     problem = state_mismatch(model.state_dict(), ckpt["model"])
     if problem:

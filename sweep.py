@@ -26,7 +26,7 @@ from typing import NamedTuple
 
 from baseline import spatial_baseline
 from toy_data import CATEGORIES
-from trainer import TrainConfig, load_data, option, parse_args
+from trainer import BEFORE_FIELD_EXISTED, TrainConfig, load_data, option, parse_args
 
 
 class Job(NamedTuple):
@@ -57,8 +57,9 @@ def settings_changed(folder: str, args: list[str]) -> list[str]:
     with open(path) as f:
         saved = json.load(f)
     wanted, defaults = asdict(parse_args(args)[0]), asdict(TrainConfig())
-    # a field an older config.json lacks was run at its default (new fields keep the old path)
-    before = {k: saved.get(k, defaults[k]) for k in wanted}
+    # a field an older config.json lacks was run at its default then (new fields keep the old
+    # path), which is today's default unless BEFORE_FIELD_EXISTED says otherwise
+    before = {k: saved.get(k, BEFORE_FIELD_EXISTED.get(k, defaults[k])) for k in wanted}
     return [f"{option(k)} {before[k]!r} there, {v!r} now" for k, v in wanted.items()
             if k not in NOT_RESULT_FIELDS and before[k] != v]
 
@@ -101,7 +102,10 @@ def read_one(job: Job, out_root: str) -> dict:
     return {"category": job.category, "seed": job.seed, "tag": job.tag, "miou": metrics["miou"],
             "miou_post": post, "protocol": metrics["protocol"],
             "minutes": history[-1].get("elapsed_s", 0.0) / 60, "steps": history[-1]["step"],
-            "eras": len(history), "alive": history[-1].get("alive"), "folder": out}
+            "eras": len(history), "alive": history[-1].get("alive"), "folder": out,
+            # the kept weights' test mIoU after every era (trainer.py's track_test_miou): the
+            # score a run with fewer eras would have ended with
+            "miou_by_era": [r.get("test_miou") for r in history]}
 
 
 def run_all(jobs: list, out_root: str, extra: list[str], parallel: int) -> list:
@@ -151,6 +155,22 @@ def table(runs: list[dict], baselines: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
+def table_at_eras(runs: list[dict], eras: list[int]) -> str:
+    """Mean ± sd over seeds of the test mIoU after each of `eras`, per category (read from
+    the runs' history, so one long sweep also answers "and with K eras?")."""
+    lines = ["| category | " + " | ".join(f"after era {k}" for k in eras) + " |",
+             "|---|" + "---|" * len(eras)]
+    for cat in dict.fromkeys(r["category"] for r in runs):
+        cells = []
+        for k in eras:
+            m = [r["miou_by_era"][k - 1] for r in runs if r["category"] == cat
+                 and len(r["miou_by_era"]) >= k and r["miou_by_era"][k - 1] is not None]
+            cells.append(f"{statistics.mean(m):.3f} ± {spread(m):.3f} ({', '.join(f'{v:.3f}' for v in m)})"
+                         if m else "-")
+        lines.append(f"| {cat} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -162,7 +182,11 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--parallel", type=int, default=1,
                     help="runs at a time (give each `-- --threads 1` when this is 2 on 2 cores)")
+    ap.add_argument("--at-eras", nargs="+", type=int, default=[], metavar="K",
+                    help="also print the test mIoU after each of these eras (from history.json)")
     args = ap.parse_args(argv)
+    if any(k < 1 for k in args.at_eras):
+        ap.error("--at-eras: eras count from 1")
     n_branches = TrainConfig.branches
     if "--branches" in extra:
         n_branches = int(extra[extra.index("--branches") + 1])
@@ -175,6 +199,9 @@ def main(argv=None) -> int:
     baselines = {c: baseline_of(c, n_branches) for c in args.categories}
     text = table(runs, baselines)
     print(f"\n{runs[0]['protocol']} test shapes; {len(args.seeds)} seeds per category\n{text}")
+    if args.at_eras:
+        print(f"\ntest mIoU after era K (the kept weights then; per seed in brackets)\n"
+              f"{table_at_eras(runs, args.at_eras)}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"runs": runs, "baselines": baselines, "extra_args": extra}, f, indent=1)

@@ -42,6 +42,24 @@ from losses import ALPHA, BETA, SUM_WEIGHT, era_warmup_weight, total_loss
 from shapes import ShapeSet, check_shape_set
 from toy_data import CATEGORIES, DEFAULT_CATEGORY, make_toy_set
 
+# CPU flags (Linux's /proc/cpuinfo names) of native bfloat16 arithmetic: with either, oneDNN
+# runs bfloat16 matmuls in hardware and `--bf16` makes the toy step faster (README, "Speed
+# and memory"); without, bfloat16 is emulated and gains little or nothing.
+NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """True if the CPU lists a NATIVE_BF16_FLAGS flag (False where there is no /proc/cpuinfo)."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return any(flag in line.split() for flag in NATIVE_BF16_FLAGS)
+    except OSError:
+        pass
+    return False
+
+
 OCCUPIED = 0.5  # a point is reconstructed as inside when O_max(p) > 0.5 (IoU, Section 3.3)
 
 
@@ -91,10 +109,12 @@ class TrainConfig:
     eras: int = 8  # K; paper: 2N = 32
     minutes: float | None = 9.5  # wall-clock cap, checked at era boundaries; None = no cap
     batch_size: int = 16  # shapes per step; paper: 16
-    # bfloat16 autocast for the training step's forward pass (matmuls and activations in
-    # bfloat16, weights, Adam and the losses' sums in float32). Only pays on CPUs with
-    # AVX512-BF16/AMX (`bench.py` says); the era-end IoU and every score stay float32.
-    bf16: bool = False
+    # bfloat16 autocast for the training step's forward pass: matmuls and activations in
+    # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a
+    # CPU run on a CPU with native bfloat16 (cpu_has_native_bf16), where it makes the toy step
+    # about 1.3x faster and trained as well (README, "Speed and memory"); off elsewhere
+    # (emulated bfloat16 gains little; untested on GPUs). The paper trains in float32.
+    bf16: bool = field(default_factory=lambda: not torch.cuda.is_available() and cpu_has_native_bf16())
     lr: float = 1e-3  # Adam learning rate; paper: 2e-4 (a fresh Adam each era, as the release)
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
@@ -159,6 +179,11 @@ class TrainConfig:
 
     def data_name(self) -> str:
         return self.data if self.data else f"toy '{self.category}'"
+
+
+# What a run whose config.json (or checkpoint) predates a field did, where that differs from
+# the field's default now: such runs trained in float32.
+BEFORE_FIELD_EXISTED = {"bf16": False}
 
 
 def build_model(cfg: TrainConfig) -> DAENet:
@@ -451,7 +476,7 @@ HELP = {
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.
 # gamma still has to be chosen per category (OFFICIAL_NOTES.md lists the release's values).
 PAPER_SETTINGS = dict(
-    branches=16, eras=32, iters_per_era=125_000, batch_size=16, lr=2e-4,  # paper, Section 3.4
+    branches=16, eras=32, iters_per_era=125_000, batch_size=16, lr=2e-4, bf16=False,  # paper, Section 3.4
     voxel_resolution=64, sample_resolution=32, points_per_shape=8192,  # release: 64^3 input
     hidden=64, encoder_width=16, outside_clamp=0.1, mask_offsets=True, warmup=True,  # release
     minutes=None)

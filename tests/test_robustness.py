@@ -448,3 +448,10 @@ def test_ctrl_c_stops_at_a_safe_point_and_the_printed_command_resumes(tmp_path):
     assert done.returncode == 0, done.stderr
     assert f"resuming {tmp_path / 'checkpoint.pt'} after era {era}" in done.stdout
     assert check_run_folder(tmp_path) == 30
+
+
+def test_a_checkpoint_from_before_bf16_existed_reads_as_float32(run_dir, tmp_path):
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    del ckpt["config"]["bf16"]
+    torch.save(ckpt, tmp_path / "old.pt")
+    assert load_checkpoint(str(tmp_path / "old.pt"))[1].bf16 is False

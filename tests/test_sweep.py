@@ -40,6 +40,12 @@ def test_a_finished_run_with_other_settings_is_refused_not_reused(tmp_path):
         "--affine True there, False now", "--minutes 1.0 there, 2.0 now"]
     with pytest.raises(ValueError, match="other settings"):
         sweep.run_all([sweep.Job("chair", 0, "", ("--minutes", "2"))], str(tmp_path), [], 1)
+    # ... unless the field's old behaviour was not today's default: runs from before `bf16`
+    # existed trained in float32, whatever this machine's default is now
+    del saved["bf16"]
+    (folder / "config.json").write_text(json.dumps(saved))
+    assert sweep.settings_changed(str(folder), [*same, "--no-bf16"]) == []
+    assert sweep.settings_changed(str(folder), [*same, "--bf16"]) == ["--bf16 False there, True now"]
 
 
 def test_an_interrupted_run_is_continued_not_restarted(tmp_path):
@@ -50,3 +56,14 @@ def test_an_interrupted_run_is_continued_not_restarted(tmp_path):
     assert sweep.trainer_args(job, str(tmp_path), ["--threads", "1"])[-1] == "--resume"
     fake_run(tmp_path, "chair", 1, 0.8, 0.85)  # finished: not run at all
     assert sweep.trainer_args(sweep.Job("chair", 1), str(tmp_path), []) is None
+
+
+def test_the_table_at_earlier_eras_reads_each_runs_history(tmp_path):
+    for seed, curve in enumerate([[0.5, 0.7, 0.8], [0.6, 0.9, 0.9]]):
+        fake_run(tmp_path, "lamp", seed, curve[-1], curve[-1])
+        (tmp_path / f"lamp-{seed}" / "history.json").write_text(json.dumps(
+            [{"step": 10 * (k + 1), "elapsed_s": 60.0, "test_miou": m} for k, m in enumerate(curve)]))
+    runs = sweep.run_all([("lamp", 0), ("lamp", 1)], str(tmp_path), [], parallel=1)
+    text = sweep.table_at_eras(runs, [2, 3, 4])
+    # after era 2: mean of 0.7 and 0.9 = 0.8, sample sd 0.1414; no run has an era 4
+    assert "| lamp | 0.800 ± 0.141 (0.700, 0.900) | 0.850 ± 0.071 (0.800, 0.900) | - |" in text

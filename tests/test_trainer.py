@@ -191,3 +191,12 @@ def test_bf16_runs_the_forward_pass_in_bfloat16_and_keeps_float32_weights(tmp_pa
     record = t.run_era()
     assert all(v.dtype == torch.float32 for v in t.model.state_dict().values() if v.is_floating_point())
     assert all(torch.isfinite(torch.tensor(v)) for v in record["losses"].values())
+
+
+def test_native_bf16_is_read_from_the_cpu_flags(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f\n")
+    assert not trainer.cpu_has_native_bf16(str(cpuinfo))
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f amx_bf16 amx_tile\n")
+    assert trainer.cpu_has_native_bf16(str(cpuinfo))
+    assert not trainer.cpu_has_native_bf16(str(tmp_path / "absent"))
