@@ -574,8 +574,8 @@ def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
     protocol = "transductive" if cfg.transductive else "held-out"
     n_test = f"{len(test)} test shapes ({protocol})" if test is not None else "no test file"
     print(f"DAE-Net on {cfg.data_name()}: {len(train)} training shapes, {n_test}, "
-          f"N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device}, "
-          f"data ready in {time.time() - t0:.1f} s", flush=True)
+          f"N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device} "
+          f"({'bfloat16' if cfg.bf16 else 'float32'} steps), data ready in {time.time() - t0:.1f} s", flush=True)
     try:
         with stop_on_ctrl_c(trainer):
             trainer.fit()
