@@ -174,6 +174,11 @@ def default_run(out_dir: str) -> dict:
             "final_test_miou": history[-1].get("test_miou")}
 
 
+def other_precision(name: str, cfg: TrainConfig) -> str:
+    """The entry name of configuration `name` in the precision it does not default to."""
+    return f"{name}_{'fp32' if cfg.bf16 else 'bf16'}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Speed and memory of the training step.")
     ap.add_argument("--quick", action="store_true", help="a few repeats; skip the slow entries")
@@ -191,12 +196,10 @@ def main(argv=None) -> int:
                "matmul_peak_gflops_bf16": peak_bf16}
     # Each configuration in both precisions (trainer.py --bf16 / --no-bf16); a bf16 step's
     # fraction is of the bf16 peak, with its fraction of the float32 peak beside it.
-    other = "fp32" if toy.bf16 else "bf16"
-    runs = [("toy", toy), (f"toy_{other}", replace(toy, bf16=not toy.bf16)), ("paper", paper),
-            (f"paper_{other}", replace(paper, bf16=not paper.bf16))]
+    runs = [run for name, cfg in (("toy", toy), ("paper", paper)) for run in
+            ((name, cfg), (other_precision(name, cfg), replace(cfg, bf16=not cfg.bf16)))]
     if args.quick:  # the paper's step takes seconds: only its default precision
-        runs.pop()
-        results[f"paper_{other}"] = None
+        results[runs.pop()[0]] = None
     for name, cfg in runs:
         slow = name.startswith("paper")  # seconds a step: one timed step after the counted one
         r = measure_config(cfg, peak_bf16 if cfg.bf16 else peak, 1 if slow else repeats,

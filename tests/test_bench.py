@@ -10,9 +10,10 @@ def test_quick_bench_writes_every_entry(tmp_path):
     assert bench.main(["--quick", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["matmul_peak_gflops"] > 0 and r["matmul_peak_gflops_bf16"] > 0
-    other = "fp32" if trainer.TrainConfig().bf16 else "bf16"  # the default's other precision
-    assert r[f"paper_{other}"] is None  # slow: skipped with --quick
-    for name in ("toy", "paper", f"toy_{other}"):
+    toy, paper = trainer.TrainConfig(), trainer.TrainConfig(**trainer.PAPER_SETTINGS)
+    assert not paper.bf16 and bench.other_precision("paper", paper) == "paper_bf16"
+    assert r["paper_bf16"] is None  # slow: skipped with --quick
+    for name in ("toy", "paper", bench.other_precision("toy", toy)):
         assert r[name]["steps_per_s"] > 0 and 0 < r[name]["peak_fraction"] < 1
         assert r[name]["gflop_per_step"] > 0
     assert r["batched_vs_loop"] > 0
