@@ -34,7 +34,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from branches import DEFORMER_SLOPE, DAENet
 from losses import total_loss
-from trainer import PAPER_SETTINGS, TrainConfig
+from trainer import PAPER_SETTINGS, TrainConfig, step_precision
 
 PEAK_MATRIX = 2048  # side of the square matmul that measures the peak (large enough to saturate)
 TARGET_MIOU = 0.90  # the quality clock: seconds until the default run's test mIoU reaches this
@@ -89,11 +89,8 @@ def loop_forward(model: DAENet, voxels, points):
 def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     voxels, points, values = batch
-    # the forward pass as trainer.Trainer.step_precision runs it
-    precision = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16)
-
     def step():
-        with precision():
+        with step_precision(cfg):  # as trainer.Trainer runs its forward pass
             o_sum, o_max, offsets, existence = forward(loop)
         loss, _ = total_loss(o_sum, o_max, values, offsets, existence, gamma=cfg.gamma)
         optimizer.zero_grad(set_to_none=True)

@@ -44,7 +44,8 @@ from toy_data import CATEGORIES, DEFAULT_CATEGORY, make_toy_set
 
 # CPU flags (Linux's /proc/cpuinfo names) of native bfloat16 arithmetic: with either, oneDNN
 # runs bfloat16 matmuls in hardware and `--bf16` makes the toy step faster (README, "Speed
-# and memory"); without, bfloat16 is emulated and gains little or nothing.
+# and memory"). Without them bfloat16 would be emulated, which was not measured here, so
+# the default stays float32 there.
 NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
 
@@ -111,9 +112,10 @@ class TrainConfig:
     batch_size: int = 16  # shapes per step; paper: 16
     # bfloat16 autocast for the training step's forward pass: matmuls and activations in
     # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a
-    # CPU run on a CPU with native bfloat16 (cpu_has_native_bf16), where it makes the toy step
-    # about 1.3x faster and trained as well (README, "Speed and memory"); off elsewhere
-    # (emulated bfloat16 gains little; untested on GPUs). The paper trains in float32.
+    # CPU run on a CPU with native bfloat16 (cpu_has_native_bf16), where it made the toy step
+    # 1.5x faster and trained chairs and tables as well (README, "Speed and memory" and
+    # "Results"); off elsewhere (emulated bfloat16 and GPUs were not measured here). The
+    # paper trains in float32.
     bf16: bool = field(default_factory=lambda: not torch.cuda.is_available() and cpu_has_native_bf16())
     lr: float = 1e-3  # Adam learning rate; paper: 2e-4 (a fresh Adam each era, as the release)
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
@@ -262,6 +264,13 @@ def keep_era(iou: float, kept_iou: float | None, tolerance: float) -> bool:
 
 
 # ----------------------------------------------------------------------------- training
+def step_precision(cfg: TrainConfig):
+    """The forward pass of a training step: bfloat16 autocast with `bf16`, else float32."""
+    if not cfg.bf16:
+        return contextlib.nullcontext()
+    return torch.autocast(cfg.device.split(":")[0], dtype=torch.bfloat16)
+
+
 class Interrupted(KeyboardInterrupt):
     """Training stopped at a safe point (between two steps) after a Ctrl-C."""
 
@@ -334,7 +343,7 @@ class Trainer:
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
                 raise Interrupted(f"stopped by Ctrl-C before step {k + 1} of era {self.era + 1}")
             V, p, target = sample_batch(*self.tensors, cfg.batch_size, cfg.points_per_shape, self.gen)
-            with self.step_precision():
+            with step_precision(cfg):
                 out = model(V, p)
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0
             loss, terms = total_loss(
@@ -376,12 +385,6 @@ class Trainer:
         self.history.append(record)
         self.era += 1
         return record
-
-    def step_precision(self):
-        """The forward pass of a training step: bfloat16 autocast with `bf16`, else float32."""
-        if not self.cfg.bf16:
-            return contextlib.nullcontext()
-        return torch.autocast(self.cfg.device.split(":")[0], dtype=torch.bfloat16)
 
     def _kept_note(self) -> str:
         saved = f"of era {self.era} is left as it was" if self.era else "was not written (no era finished)"

@@ -185,7 +185,7 @@ def test_paper_flag_sets_the_papers_settings():
 def test_bf16_runs_the_forward_pass_in_bfloat16_and_keeps_float32_weights(tmp_path, tiny_data, bf16):
     t = tiny_trainer(tmp_path, tiny_data, bf16=bf16)
     V, p, _ = trainer.sample_batch(*t.tensors, 2, 16, torch.Generator().manual_seed(0))
-    with t.step_precision():
+    with trainer.step_precision(t.cfg):
         out = t.model(V, p)
     assert out.o_sum.dtype == (torch.bfloat16 if bf16 else torch.float32)
     record = t.run_era()
