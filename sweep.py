@@ -59,7 +59,7 @@ def settings_changed(folder: str, args: list[str]) -> list[str]:
     wanted, defaults = asdict(parse_args(args)[0]), asdict(TrainConfig())
     # a field an older config.json lacks was run at its default then (new fields keep the old
     # path), which is today's default unless BEFORE_FIELD_EXISTED says otherwise
-    before = {k: saved.get(k, BEFORE_FIELD_EXISTED.get(k, defaults[k])) for k in wanted}
+    before = {**defaults, **BEFORE_FIELD_EXISTED, **saved}  # layered as load_checkpoint does
     return [f"{option(k)} {before[k]!r} there, {v!r} now" for k, v in wanted.items()
             if k not in NOT_RESULT_FIELDS and before[k] != v]
 
