@@ -32,8 +32,8 @@ Each letter of a variant's name is a TrainConfig switch (the full model TDFR is 
 Every (variant, category, seed) is one `python trainer.py` child process, run by
 `sweep.run_all` (finished run folders are reused). Options after `--` go to every run.
 
-Fed by: `trainer.py` (TrainConfig, the runs), `sweep.py` (running them), their run folders
-(metrics.json, history.json, checkpoint.pt). Feeds: the README's ablation section.
+Fed by: `config.py` (TrainConfig), `trainer.py` (the runs), `sweep.py` (running them), their
+run folders (metrics.json, history.json, checkpoint.pt). Feeds: the README's ablation section.
 """
 from __future__ import annotations
 
@@ -45,10 +45,10 @@ import os
 import statistics
 import sys
 
+from config import TrainConfig, option
 from losses import PAPER_GAMMAS
 from sweep import Job, run_all, spread
 from toy_data import CATEGORIES
-from trainer import TrainConfig, option
 
 # --- The variants of Table 2 ---------------------------------------------------------------
 

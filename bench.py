@@ -33,8 +33,9 @@ from torch.nn import functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 from branches import DEFORMER_SLOPE, DAENet
+from config import PAPER_SETTINGS, TrainConfig
 from losses import total_loss
-from trainer import PAPER_SETTINGS, TrainConfig, step_precision
+from trainer import step_precision
 
 PEAK_MATRIX = 2048  # side of the square matmul that measures the peak (large enough to saturate)
 TARGET_MIOU = 0.90  # the quality clock: seconds until the default run's test mIoU reaches this

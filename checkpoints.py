@@ -20,9 +20,9 @@ A run folder (`--out`, default `runs/<category>-<seed>`) holds:
 Every file is replaced atomically (`save_atomically`, `write_json`): a reader sees the old
 file or the new one, never half of one.
 
-Fed by: `trainer.py` (`Trainer.fit` saves the run after each era; its `TrainConfig` and
-`build_model` turn a saved config back into a network). Consumed by: `trainer.py` (the run
-folder, `--resume`) and `evaluate.py` (`--checkpoint`, `metrics.json`).
+Fed by: `trainer.py` (`Trainer.fit` saves the run after each era; `config.TrainConfig` and
+`trainer.build_model` turn a saved config back into a network). Consumed by: `trainer.py`
+(the run folder, `--resume`) and `evaluate.py` (`--checkpoint`, `metrics.json`).
 """
 from __future__ import annotations
 
@@ -33,9 +33,10 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from config import BEFORE_FIELD_EXISTED, TrainConfig, option
+
 if TYPE_CHECKING:
     from branches import DAENet
-    from trainer import TrainConfig
 
 
 # ----------------------------------------------------------------------------- atomic writes
@@ -135,7 +136,7 @@ RESUME_KEYS = ("era", "step", "ages", "kept_iou", "existence_rate", "history", "
 def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig, dict]:
     """(model with the last kept era's weights, its config, the whole checkpoint dict).
     A missing file raises FileNotFoundError; anything else wrong with it a one-line ValueError."""
-    from trainer import BEFORE_FIELD_EXISTED, TrainConfig, build_model  # late: trainer.py imports this file
+    from trainer import build_model  # late: trainer.py imports this file
 
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path}")
@@ -174,8 +175,6 @@ FILE_FIELDS = ("data", "test_data")  # compared by file name, so a moved folder 
 
 def config_differences(saved: TrainConfig, cfg: TrainConfig) -> list[str]:
     """'--branches 8 in the checkpoint, 4 now' for every run-making field that differs."""
-    from trainer import option  # late import: trainer.py imports this file
-
     names = MODEL_FIELDS + DATA_FIELDS + (FILE_FIELDS if cfg.data or saved.data else TOY_FIELDS)
     value = lambda c, n: os.path.basename(getattr(c, n)) if n in FILE_FIELDS else getattr(c, n)
     return [f"{option(n)} {value(saved, n)!r} in the checkpoint, {value(cfg, n)!r} now"

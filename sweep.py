@@ -25,8 +25,9 @@ from dataclasses import asdict
 from typing import NamedTuple
 
 from baseline import spatial_baseline
+from config import BEFORE_FIELD_EXISTED, TrainConfig, option
 from toy_data import CATEGORIES
-from trainer import BEFORE_FIELD_EXISTED, TrainConfig, load_data, option, parse_args
+from trainer import load_data, parse_args
 
 
 class Job(NamedTuple):

@@ -377,7 +377,7 @@ def _summary(with_baseline):
         print("  surface points per part: " + ", ".join(f"{n} {c:.2f}" for n, c in shares))
         if with_baseline:  # k-means on the 256 train shapes, scored on 100 test shapes
             from baseline import spatial_baseline
-            from trainer import TrainConfig  # late: trainer.py imports this file
+            from config import TrainConfig  # late: config.py imports this file
             n = TrainConfig.branches  # as many centroids as the model has branches
             test = make_toy_set(category, "test", n_shapes=100)
             print(f"  spatial baseline mIoU ({n} centroids, the default N): "

@@ -49,7 +49,7 @@ from meshes import (PART_COLOURS, TEMPLATE_HALF, TEMPLATE_RESOLUTION, WORLD_HALF
 
 # A branch is alive when its mean existence over the training shapes reaches 10%
 # (Sec. 3.3: "lower than a threshold (10%), the branch is considered 'dead'";
-# trainer.TrainConfig.dead_threshold). Not imported: trainer.py imports this file.
+# config.TrainConfig.dead_threshold; tests/test_visualize.py checks that the two agree).
 DEAD_THRESHOLD = 0.1
 
 VIEW = dict(elev=20, azim=35, vertical_axis="y")  # y up; a chair (back at -z) from the front right

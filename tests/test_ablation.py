@@ -12,17 +12,18 @@ import trainer
 from ablation import VARIANTS, variant_config, variant_options
 from branches import Branches, DAENet
 from checkpoints import load_checkpoint
+from config import TrainConfig, option
 from encoder import EncoderOutput
-from losses import BETA, total_loss
+from losses import ALPHA, BETA, total_loss
 from sweep import Job, run_all
 from test_model import perturb_, random_code  # the same helpers as the full model's tests
 from toy_data import make_toy_set
-from trainer import TrainConfig, Trainer
+from trainer import Trainer
 
 N, H = 3, 8
 TINY = dict(branches=4, hidden=8, encoder_width=2, batch_size=4, points_per_shape=64,
             iou_points_per_shape=128, n_train=8, n_test=4, iters_per_era=2, eras=2)
-TINY_ARGS = [a for k, v in TINY.items() for a in (trainer.option(k), str(v))] + ["--no-figures"]
+TINY_ARGS = [a for k, v in TINY.items() for a in (option(k), str(v))] + ["--no-figures"]
 
 
 def changed(code: EncoderOutput, what: str, seed=2) -> EncoderOutput:
@@ -136,7 +137,7 @@ def test_B_S_has_alpha_0():
     o_max = x.pop("o_max")
     for name in VARIANTS:
         cfg = variant_config(name)
-        assert cfg.alpha == (0.0 if name.startswith("B_S") else trainer.ALPHA)
+        assert cfg.alpha == (0.0 if name.startswith("B_S") else ALPHA)
         same = torch.equal(loss_of(cfg, o_max=o_max, **x), loss_of(cfg, o_max=o_max + 0.5, **x))
         assert same == name.startswith("B_S")
 

@@ -2,7 +2,7 @@
 import json
 
 import bench
-import trainer
+from config import PAPER_SETTINGS, TrainConfig
 
 
 def test_quick_bench_writes_every_entry(tmp_path):
@@ -10,7 +10,7 @@ def test_quick_bench_writes_every_entry(tmp_path):
     assert bench.main(["--quick", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["matmul_peak_gflops"] > 0 and r["matmul_peak_gflops_bf16"] > 0
-    toy, paper = trainer.TrainConfig(), trainer.TrainConfig(**trainer.PAPER_SETTINGS)
+    toy, paper = TrainConfig(), TrainConfig(**PAPER_SETTINGS)
     assert not paper.bf16 and bench.other_precision("paper", paper) == "paper_bf16"
     assert r["paper_bf16"] is None  # slow: skipped with --quick
     for name in ("toy", "paper", bench.other_precision("toy", toy)):

@@ -18,10 +18,11 @@ import checkpoints
 import evaluate
 import trainer
 from checkpoints import load_checkpoint
+from config import TrainConfig
 from evaluate import evaluate_model
 from shapes import check_shape_set
 from toy_data import make_toy_set
-from trainer import TrainConfig, Trainer
+from trainer import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(branches=4, hidden=8, encoder_width=2, iters_per_era=2, eras=2, batch_size=4,

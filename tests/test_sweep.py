@@ -27,7 +27,7 @@ def test_finished_runs_are_read_not_trained_and_tabled(tmp_path):
 def test_a_finished_run_with_other_settings_is_refused_not_reused(tmp_path):
     from dataclasses import asdict
 
-    from trainer import TrainConfig
+    from config import TrainConfig
 
     fake_run(tmp_path, "chair", 0, 0.8, 0.85)
     folder = tmp_path / "chair-0"

@@ -5,10 +5,12 @@ import os
 import pytest
 import torch
 
+import config
 import evaluate
 import trainer
+from config import TrainConfig
 from toy_data import make_toy_set
-from trainer import TrainConfig, Trainer, branches_to_revive, keep_era
+from trainer import Trainer, branches_to_revive, keep_era
 
 TINY = dict(branches=4, hidden=8, encoder_width=2, iters_per_era=2, eras=2, batch_size=4,
             points_per_shape=64, iou_points_per_shape=128, n_train=8, n_test=4, minutes=None)
@@ -24,7 +26,7 @@ def tiny_data():
 def tiny_args(out, **kw) -> list[str]:
     """trainer.py's command line for the TINY config (fields in `kw` override it)."""
     cfg = {**TINY, "eras": 1, **kw}
-    return [a for k, v in cfg.items() for a in (trainer.option(k), "none" if v is None else str(v))] + [
+    return [a for k, v in cfg.items() for a in (config.option(k), "none" if v is None else str(v))] + [
         "--no-figures", "--out", str(out), "--device", "cpu"]
 
 
@@ -196,7 +198,7 @@ def test_bf16_runs_the_forward_pass_in_bfloat16_and_keeps_float32_weights(tmp_pa
 def test_native_bf16_is_read_from_the_cpu_flags(tmp_path):
     cpuinfo = tmp_path / "cpuinfo"
     cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f\n")
-    assert not trainer.cpu_has_native_bf16(str(cpuinfo))
+    assert not config.cpu_has_native_bf16(str(cpuinfo))
     cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f amx_bf16 amx_tile\n")
-    assert trainer.cpu_has_native_bf16(str(cpuinfo))
-    assert not trainer.cpu_has_native_bf16(str(tmp_path / "absent"))
+    assert config.cpu_has_native_bf16(str(cpuinfo))
+    assert not config.cpu_has_native_bf16(str(tmp_path / "absent"))

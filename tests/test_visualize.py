@@ -13,9 +13,9 @@ import torch
 import evaluate
 import meshes as ms
 import visualize as vz
+from config import TrainConfig
 from test_meshes import N, TRANSLATIONS, awake_model, tiny_model
 from toy_data import make_toy_set
-from trainer import TrainConfig
 
 
 @pytest.fixture(scope="module")

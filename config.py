@@ -1,0 +1,181 @@
+"""The settings of a DAE-Net run: one dataclass, `TrainConfig`, with a comment on every field
+(paper Sections 3.3 "Overcoming local minima" and 3.4 "Training details" for the training
+scheme, Section 3.2's Eq. 6 for the loss weights, Section 4 for the data and the ablation's
+switches).
+
+    "We set branch number N=16 ... We train each model 2N eras with each era consisting of
+     125,000 iterations of training. In each iteration, we set the mini-batch size to 16. The
+     model is trained with Adam optimizer with a learning rate of 0.0002."
+
+The defaults are the toy CPU run's (`python trainer.py`); beside each field that has one
+is the paper's value, or the release's where the paper gives none. `PAPER_SETTINGS` is
+`--paper`: the paper's training settings and the release's network and loss details at once
+(gamma is still chosen per category). The `bf16` default reads the CPU's flags
+(`cpu_has_native_bf16`). `TrainConfig.validate` refuses, before any step, settings that
+cannot train; `BEFORE_FIELD_EXISTED` says what a run saved before a field existed did.
+
+Fed by: `toy_data.py` (the categories) and `losses.py` (ALPHA, BETA, SUM_WEIGHT).
+Consumed by: `trainer.py` (one option per field, the run), `checkpoints.py` (a saved
+`config.json` back into a TrainConfig), `sweep.py`, `ablation.py` (Table 2's variants as
+TrainConfigs), `bench.py` and `toy_data.py`.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+
+import torch
+
+from losses import ALPHA, BETA, SUM_WEIGHT
+from toy_data import CATEGORIES, DEFAULT_CATEGORY
+
+# CPU flags (Linux's /proc/cpuinfo names) of native bfloat16 arithmetic: with either, oneDNN
+# runs bfloat16 matmuls in hardware and `--bf16` makes the toy step faster (README, "Speed
+# and memory"). Without them bfloat16 would be emulated, which was not measured here, so
+# the default stays float32 there.
+NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """True if the CPU lists a NATIVE_BF16_FLAGS flag (False where there is no /proc/cpuinfo)."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return any(flag in line.split() for flag in NATIVE_BF16_FLAGS)
+    except OSError:
+        pass
+    return False
+
+
+def option(name: str) -> str:
+    """The command-line option of a TrainConfig field: iters_per_era -> --iters-per-era."""
+    return "--" + name.replace("_", "-")
+
+
+@dataclass
+class TrainConfig:
+    """Defaults are the toy CPU run's; the paper's settings are given beside each field."""
+
+    # --- data ---
+    category: str = DEFAULT_CATEGORY  # toy category (toy_data.CATEGORIES); paper: one model per category
+    data: str = ""  # a BAE-Net HDF5 training file (paper_data.py); "" = the toy category
+    test_data: str = ""  # with `data`: the HDF5 test file, labelled points in points/ beside it
+    data_seed: int = 0  # seed of the toy shapes (fixed, so runs with other `seed`s see the same data)
+    n_train: int = 256  # training shapes; paper: the whole category (55 to 5,263 shapes)
+    n_test: int = 100  # held-out shapes that carry part labels, for the test mIoU
+    voxel_resolution: int = 16  # encoder input R; paper: 64. 16 trains best per CPU minute (FINDINGS.md)
+    sample_resolution: int = 16  # grid the query points come from; paper release: 32 or 64
+    points_per_shape: int = 512  # query points per shape per step; paper release: 2,048 at 32^3
+    transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
+    # --- network ---
+    # N; paper: 16 (8 for categories with few parts). 12 segments the toy chairs and tables
+    # clearly better than 8 within the time budget (README, "What was tried"); 16 is slower
+    # per step and was not better after as many steps.
+    branches: int = 12
+    hidden: int = 32  # hidden width of D_i and G_i; paper release: 64
+    encoder_width: int = 8  # ef, the encoder's first channel count; paper release: 16
+    deform: bool = True  # use the deformers D_i (False = the ablation's affine-only T)
+    # The ablation's base model B (Section 4.2; ablation.py): affine=False drops A_i
+    # (p_i^local = p), template_latent=True conditions G_i on the shape's Z_i, G_i(p, Z_i).
+    affine: bool = True  # use the affine transforms A_i (False = the ablation's B)
+    template_latent: bool = False  # G_i(p_hat, Z_i) instead of a shared template G_i(p_hat)
+    # --- loss (Eq. 6) ---
+    gamma: float = 0.002  # weight of L_sparse; paper: chosen per category from 0.02/0.01/0.002/0.001
+    alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
+    sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
+    beta: float = BETA  # weight of L_deform; paper: 100
+    outside_clamp: float | None = None  # release: 0.1 (losses.py); None = the paper's plain squared error
+    mask_offsets: bool = False  # release: True, offsets weighted by the detached G_i in L_deform
+    warmup: bool = True  # release: regularisers ramp 0.001x -> 1x within each era (losses.era_warmup_weight)
+    affine_weight: float = 0.0  # weight of the release's affine term (losses.affine_loss); paper and release: 0
+    # --- optimisation and the training scheme (Section 3.3-3.4) ---
+    iters_per_era: int = 1000  # M; paper: 125,000
+    eras: int = 8  # K; paper: 2N = 32
+    minutes: float | None = 9.5  # wall-clock cap, checked at era boundaries; None = no cap
+    batch_size: int = 16  # shapes per step; paper: 16
+    # bfloat16 autocast for the training step's forward pass: matmuls and activations in
+    # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a
+    # CPU run on a CPU with native bfloat16 (cpu_has_native_bf16), where it made the toy step
+    # 1.5x faster and trained chairs and tables as well (README, "Speed and memory" and
+    # "Results"); off elsewhere (emulated bfloat16 and GPUs were not measured here). The
+    # paper trains in float32.
+    bf16: bool = field(default_factory=lambda: not torch.cuda.is_available() and cpu_has_native_bf16())
+    lr: float = 1e-3  # Adam learning rate; paper: 2e-4 (a fresh Adam each era, as the release)
+    revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
+    dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
+    # NOTE(official code): keep an era if (1 - IoU) < 1.05 (1 - IoU_kept), i.e. allow 5% more
+    # reconstruction error than the last kept era. The paper says "better"; the tolerance lets
+    # a revive that splits or merges a part survive a tiny loss of IoU.
+    keep_tolerance: float = 1.05
+    iou_points_per_shape: int = 2048  # points per shape for the era-end IoU and existence rates
+    # --- run ---
+    seed: int = 0  # seed of the weights and of the batch order
+    device: str = field(default_factory=lambda: "cuda" if torch.cuda.is_available() else "cpu")
+    out: str = ""  # run folder; "" = runs/<category>-<seed>
+    log_every: int = 0  # also print a progress line every this many steps (0 = once per era)
+    threads: int = 0  # CPU threads for torch; 0 = torch's default (all cores)
+    figures: bool = True  # draw the figures (visualize.py) into the run folder at the end
+    # After each era, also score the kept weights on the labelled test shapes (history's
+    # `test_miou`, for the curves and bench.py's quality clock). It never steers training:
+    # keep/revert uses the training reconstruction only. About a second per era.
+    track_test_miou: bool = True
+
+    def validate(self) -> None:
+        positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
+                    "iters_per_era", "eras", "batch_size", "iou_points_per_shape"]
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        for name in ["seed", "data_seed", "log_every", "threads"]:
+            if getattr(self, name) < 0:
+                raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
+        for name in ["gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
+            value = getattr(self, name)
+            if not 0 <= value < math.inf:  # `not` so that nan is refused too
+                raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")
+        if self.alpha == 0 and self.sum_weight == 0:
+            raise ValueError("--alpha 0 with --sum-weight 0 leaves no reconstruction loss to train on")
+        for name in ["lr", "keep_tolerance"]:
+            value = getattr(self, name)
+            if not 0 < value < math.inf:
+                raise ValueError(f"{option(name)} must be a finite number > 0, got {value}")
+        if self.minutes is not None and not self.minutes > 0:
+            raise ValueError(f"--minutes must be > 0 (or 'none'), got {self.minutes}")
+        if not 0 <= self.dead_threshold <= 1:  # a fraction of shapes
+            raise ValueError(f"--dead-threshold must be in [0, 1], got {self.dead_threshold}")
+        if self.outside_clamp is not None and not 0 <= self.outside_clamp < 1:  # an occupancy
+            raise ValueError(f"--outside-clamp must be in [0, 1) or 'none', got {self.outside_clamp}")
+        for name in ("voxel_resolution", "sample_resolution"):
+            if getattr(self, name) not in (16, 32, 64):
+                raise ValueError(f"--{name.replace('_', '-')} must be 16, 32 or 64, got {getattr(self, name)}")
+        if self.sample_resolution > 16 and self.points_per_shape > self.sample_resolution ** 3:
+            raise ValueError(f"--points-per-shape {self.points_per_shape} is more than the grid holds")
+        for name in ("data", "test_data"):
+            if getattr(self, name) and not os.path.isfile(getattr(self, name)):
+                raise ValueError(f"--{name.replace('_', '-')}: no such file {getattr(self, name)}")
+        if self.test_data and not self.data:
+            raise ValueError("--test-data goes with --data (the toy data brings its own test split)")
+        if not self.data and self.category not in CATEGORIES:
+            raise ValueError(f"unknown toy category {self.category!r}; choose from {sorted(CATEGORIES)}")
+
+    def run_dir(self) -> str:
+        name = os.path.splitext(os.path.basename(self.data))[0] if self.data else self.category
+        return self.out or os.path.join("runs", f"{name}-{self.seed}")
+
+    def data_name(self) -> str:
+        return self.data if self.data else f"toy '{self.category}'"
+
+
+# What a run whose config.json (or checkpoint) predates a field did, where that differs from
+# the field's default now: such runs trained in float32.
+BEFORE_FIELD_EXISTED = {"bf16": False}
+
+# `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.
+# gamma still has to be chosen per category (OFFICIAL_NOTES.md lists the release's values).
+PAPER_SETTINGS = dict(
+    branches=16, eras=32, iters_per_era=125_000, batch_size=16, lr=2e-4, bf16=False,  # paper, Section 3.4
+    voxel_resolution=64, sample_resolution=32, points_per_shape=8192,  # release: 64^3 input
+    hidden=64, encoder_width=16, outside_clamp=0.1, mask_offsets=True, warmup=True,  # release
+    minutes=None)
