@@ -344,7 +344,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     defaults = TrainConfig()
     for f in fields(TrainConfig):
         default, flag = getattr(defaults, f.name), "--" + f.name.replace("_", "-")
-        help_text = HELP.get(f.name, "see TrainConfig in trainer.py") + f" (default: {default})"
+        help_text = HELP.get(f.name, "see TrainConfig in config.py") + f" (default: {default})"
         if f.name == "device":
             ap.add_argument(flag, default=None, choices=["cpu", "cuda"], help="cuda when available")
         elif isinstance(default, bool):
