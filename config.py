@@ -13,6 +13,7 @@ is the paper's value, or the release's where the paper gives none. `PAPER_SETTIN
 (gamma is still chosen per category). The `bf16` default reads the CPU's flags
 (`cpu_has_native_bf16`). `TrainConfig.validate` refuses, before any step, settings that
 cannot train; `BEFORE_FIELD_EXISTED` says what a run saved before a field existed did.
+`parse_args` makes every field a command-line option of `python trainer.py`.
 
 Fed by: `toy_data.py` (the categories) and `losses.py` (ALPHA, BETA, SUM_WEIGHT).
 Consumed by: `trainer.py` (one option per field, the run), `checkpoints.py` (a saved
@@ -21,9 +22,11 @@ TrainConfigs), `bench.py` and `toy_data.py`.
 """
 from __future__ import annotations
 
+import argparse
 import math
 import os
-from dataclasses import dataclass, field
+import sys
+from dataclasses import dataclass, field, fields
 
 import torch
 
@@ -179,3 +182,57 @@ PAPER_SETTINGS = dict(
     voxel_resolution=64, sample_resolution=32, points_per_shape=8192,  # release: 64^3 input
     hidden=64, encoder_width=16, outside_clamp=0.1, mask_offsets=True, warmup=True,  # release
     minutes=None)
+
+
+# ----------------------------------------------------------------------------- command line
+# Options with a help text of their own; every other TrainConfig field is an option too,
+# named after the field (see the comments in TrainConfig above).
+HELP = {
+    "category": f"toy category, one of {sorted(CATEGORIES)}",
+    "branches": "N, the number of branches (parts)",
+    "gamma": "weight of L_sparse in Eq. 6",
+    "iters_per_era": "M, iterations per era",
+    "eras": "K, the number of eras",
+    "minutes": "wall-clock budget in minutes, checked at era boundaries",
+    "out": "run folder (default runs/<category>-<seed>)",
+    "transductive": "the paper's protocol: train on the test shapes too (without their labels)",
+}
+
+
+def _optional_float(text: str) -> float | None:
+    return None if text.lower() in ("none", "off") else float(text)
+
+
+def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
+    ap = argparse.ArgumentParser(description="Train DAE-Net on toy shapes and print the test mIoU.")
+    defaults = TrainConfig()
+    for f in fields(TrainConfig):
+        default, flag = getattr(defaults, f.name), "--" + f.name.replace("_", "-")
+        help_text = HELP.get(f.name, "see TrainConfig in config.py") + f" (default: {default})"
+        if f.name == "device":
+            ap.add_argument(flag, default=None, choices=["cpu", "cuda"], help="cuda when available")
+        elif isinstance(default, bool):
+            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+        elif f.name in ("minutes", "outside_clamp"):
+            ap.add_argument(flag, type=_optional_float, default=default, help=help_text + "; 'none' = off")
+        else:
+            ap.add_argument(flag, type=type(default), default=default, help=help_text)
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last era")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="start afresh in a run folder that holds an earlier run (its files are replaced)")
+    ap.add_argument("--paper", action="store_true",
+                    help="start from the paper's settings (N=16, 64^3, 2N eras of 125,000 steps: a GPU job)")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--paper" in argv:
+        ap.set_defaults(**PAPER_SETTINGS)
+    a = ap.parse_args(argv)
+    if a.device == "cuda" and not torch.cuda.is_available():
+        ap.error("--device cuda: no CUDA device is available here")
+    cfg = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig) if f.name != "device"})
+    if a.device:
+        cfg.device = a.device
+    try:
+        cfg.validate()
+    except ValueError as e:
+        ap.error(str(e))
+    return cfg, a

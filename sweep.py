@@ -25,9 +25,9 @@ from dataclasses import asdict
 from typing import NamedTuple
 
 from baseline import spatial_baseline
-from config import BEFORE_FIELD_EXISTED, TrainConfig, option
+from config import BEFORE_FIELD_EXISTED, TrainConfig, option, parse_args
 from toy_data import CATEGORIES
-from trainer import load_data, parse_args
+from trainer import load_data
 
 
 class Job(NamedTuple):

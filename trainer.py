@@ -9,8 +9,8 @@ minima" and 3.4 "Training details"), and the project's main job.
      is better than the previous one, we keep the current network weights; otherwise we load
      the network weights of the previous era."
 
-Fed by: `config.py` (the run's TrainConfig: each field is an option here, `--paper` sets
-PAPER_SETTINGS) and `toy_data.py` (or `paper_data.py`), checked by `shapes.check_shape_set`
+Fed by: `config.py` (the run's TrainConfig, from the command line by `config.parse_args`:
+each field is an option, `--paper` sets PAPER_SETTINGS) and `toy_data.py` (or `paper_data.py`), checked by `shapes.check_shape_set`
 -> `branches.DAENet` -> `losses.total_loss`.
 Feeds: `evaluate.py` (the test mIoU printed at the end) and the run folder through
 `checkpoints.py` (`checkpoint.pt`, `history.json`, `config.json`; also read back by `--resume`).
@@ -23,7 +23,6 @@ resumed run ends with the same weights, bit for bit on the CPU, as an uninterrup
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import math
 import os
@@ -32,17 +31,17 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict
 
 import torch
 
 from branches import DAENet
 from checkpoints import (load_resumable, prepare_run_dir, remove_stale_temporaries, save_atomically,
                          write_json)
-from config import PAPER_SETTINGS, TrainConfig
+from config import TrainConfig, parse_args
 from losses import era_warmup_weight, total_loss
 from shapes import ShapeSet, check_shape_set
-from toy_data import CATEGORIES, make_toy_set
+from toy_data import make_toy_set
 
 OCCUPIED = 0.5  # a point is reconstructed as inside when O_max(p) > 0.5 (IoU, Section 3.3)
 
@@ -321,59 +320,6 @@ def stop_on_ctrl_c(trainer: Trainer):
 
 
 # ----------------------------------------------------------------------------- command line
-# Options with a help text of their own; every other TrainConfig field is an option too,
-# named after the field (see the comments in config.py's TrainConfig).
-HELP = {
-    "category": f"toy category, one of {sorted(CATEGORIES)}",
-    "branches": "N, the number of branches (parts)",
-    "gamma": "weight of L_sparse in Eq. 6",
-    "iters_per_era": "M, iterations per era",
-    "eras": "K, the number of eras",
-    "minutes": "wall-clock budget in minutes, checked at era boundaries",
-    "out": "run folder (default runs/<category>-<seed>)",
-    "transductive": "the paper's protocol: train on the test shapes too (without their labels)",
-}
-
-
-def _optional_float(text: str) -> float | None:
-    return None if text.lower() in ("none", "off") else float(text)
-
-
-def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
-    ap = argparse.ArgumentParser(description="Train DAE-Net on toy shapes and print the test mIoU.")
-    defaults = TrainConfig()
-    for f in fields(TrainConfig):
-        default, flag = getattr(defaults, f.name), "--" + f.name.replace("_", "-")
-        help_text = HELP.get(f.name, "see TrainConfig in config.py") + f" (default: {default})"
-        if f.name == "device":
-            ap.add_argument(flag, default=None, choices=["cpu", "cuda"], help="cuda when available")
-        elif isinstance(default, bool):
-            ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
-        elif f.name in ("minutes", "outside_clamp"):
-            ap.add_argument(flag, type=_optional_float, default=default, help=help_text + "; 'none' = off")
-        else:
-            ap.add_argument(flag, type=type(default), default=default, help=help_text)
-    ap.add_argument("--resume", action="store_true", help="continue the run in --out from its last era")
-    ap.add_argument("--overwrite", action="store_true",
-                    help="start afresh in a run folder that holds an earlier run (its files are replaced)")
-    ap.add_argument("--paper", action="store_true",
-                    help="start from the paper's settings (N=16, 64^3, 2N eras of 125,000 steps: a GPU job)")
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if "--paper" in argv:
-        ap.set_defaults(**PAPER_SETTINGS)
-    a = ap.parse_args(argv)
-    if a.device == "cuda" and not torch.cuda.is_available():
-        ap.error("--device cuda: no CUDA device is available here")
-    cfg = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig) if f.name != "device"})
-    if a.device:
-        cfg.device = a.device
-    try:
-        cfg.validate()
-    except ValueError as e:
-        ap.error(str(e))
-    return cfg, a
-
-
 EXIT_BAD_INPUT = 2  # as argparse exits on a bad option
 EXIT_INTERRUPTED = 130  # 128 + SIGINT: the shell's status of a job stopped by Ctrl-C
 

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import ablation
+import config
 import trainer
 from ablation import VARIANTS, variant_config, variant_options
 from branches import Branches, DAENet
@@ -166,7 +167,7 @@ def test_names_are_their_switches_and_TDFR_is_the_default():
 
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_the_command_line_of_a_variant_is_its_config(name):
-    assert trainer.parse_args(variant_options(name))[0] == variant_config(name)
+    assert config.parse_args(variant_options(name))[0] == variant_config(name)
 
 
 # --- R: the training scheme, or one plain run ------------------------------------------------

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 import checkpoints
+import config
 import evaluate
 import trainer
 from checkpoints import load_checkpoint
@@ -173,7 +174,7 @@ def test_cli_prints_bad_data_as_one_line_and_exits_2(tmp_path, data, capsys, mon
 ])
 def test_nonsensical_options_exit_2_with_the_option_named(argv, expected, capsys):
     with pytest.raises(SystemExit) as e:
-        trainer.parse_args(argv + ["--device", "cpu"])
+        config.parse_args(argv + ["--device", "cpu"])
     assert e.value.code == 2 and expected in capsys.readouterr().err
 
 

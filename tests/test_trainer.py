@@ -175,11 +175,11 @@ def test_main_trains_on_the_paper_sample_chairs(tmp_path, capsys):
 
 
 def test_paper_flag_sets_the_papers_settings():
-    cfg, _ = trainer.parse_args(["--paper", "--gamma", "0.01", "--device", "cpu"])
+    cfg, _ = config.parse_args(["--paper", "--gamma", "0.01", "--device", "cpu"])
     assert (cfg.branches, cfg.eras, cfg.iters_per_era, cfg.lr, cfg.voxel_resolution) == \
         (16, 32, 125_000, 2e-4, 64)
     assert cfg.gamma == 0.01 and cfg.outside_clamp == 0.1
-    cfg, _ = trainer.parse_args(["--paper", "--branches", "8", "--device", "cpu"])
+    cfg, _ = config.parse_args(["--paper", "--branches", "8", "--device", "cpu"])
     assert cfg.branches == 8 and cfg.eras == 32  # explicit options still win
 
 
