@@ -66,7 +66,10 @@ class TrainConfig:
     data: str = ""  # a BAE-Net HDF5 training file (paper_data.py); "" = the toy category
     test_data: str = ""  # with `data`: the HDF5 test file, labelled points in points/ beside it
     data_seed: int = 0  # seed of the toy shapes (fixed, so runs with other `seed`s see the same data)
-    n_train: int = 256  # training shapes; paper: the whole category (55 to 5,263 shapes)
+    # training shapes; paper: the whole category (55 to 5,263 shapes). 1,024 rather than 256:
+    # with --mask-offsets it lifted the 9-run mean of every category but lamp (README,
+    # "Results"); a larger set only costs data time (about 12 s) and the era-end measure.
+    n_train: int = 1024
     n_test: int = 100  # held-out shapes that carry part labels, for the test mIoU
     voxel_resolution: int = 16  # encoder input R; paper: 64. 16 trains best per CPU minute (FINDINGS.md)
     sample_resolution: int = 16  # grid the query points come from; paper release: 32 or 64
@@ -90,7 +93,10 @@ class TrainConfig:
     sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
     beta: float = BETA  # weight of L_deform; paper: 100
     outside_clamp: float | None = None  # release: 0.1 (losses.py); None = the paper's plain squared error
-    mask_offsets: bool = False  # release: True, offsets weighted by the detached G_i in L_deform
+    # NOTE(official code): offsets weighted by the detached G_i in L_deform, as the release
+    # does, so deforming empty space costs nothing; the paper's Eq. 4 weighs every offset.
+    # On (since session 5): see n_train above; --no-mask-offsets for the paper's Eq. 4.
+    mask_offsets: bool = True
     warmup: bool = True  # release: regularisers ramp 0.001x -> 1x within each era (losses.era_warmup_weight)
     affine_weight: float = 0.0  # weight of the release's affine term (losses.affine_loss); paper and release: 0
     # --- optimisation and the training scheme (Section 3.3-3.4) ---

@@ -7,7 +7,8 @@ Equations are numbered as the paper's `align` blocks appear (Eq. 1 is the transf
 auto-encoder of the related work). Called with their default arguments these functions
 compute the paper's equations exactly. The authors' released code differs in three places
 (../shared/OFFICIAL_NOTES.md), and has one more term that it leaves at weight 0; each is a
-named option, off by default:
+named option, off by default here (the trainer turns two of them on: `config.py`'s
+`mask_offsets` and `warmup`):
 
 - `outside_clamp`: outside points are penalised only above a floor (release: 0.1);
 - `deform_weight`: offsets are weighted by the detached template occupancy G_i, so the

@@ -364,9 +364,10 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
 
 def _summary(with_baseline):
     """Counts, occupancy and generation time per category; optionally the spatial baseline."""
+    from config import TrainConfig  # late: config.py imports this file
     for category in CATEGORIES:
         start = time.perf_counter()
-        data = make_toy_set(category, "train", n_shapes=256)
+        data = make_toy_set(category, "train", n_shapes=TrainConfig.n_train)  # the runs' set
         seconds = time.perf_counter() - start
         counts = np.bincount(np.concatenate(data.surface_labels), minlength=len(data.part_names))
         print(f"{category}: {len(data)} shapes in {seconds:.1f} s; "
@@ -375,11 +376,10 @@ def _summary(with_baseline):
               f"{len(set(data.structures))} structures")
         shares = zip(data.part_names, counts / counts.sum())
         print("  surface points per part: " + ", ".join(f"{n} {c:.2f}" for n, c in shares))
-        if with_baseline:  # k-means on the 256 train shapes, scored on 100 test shapes
+        if with_baseline:  # k-means on the training shapes, scored on the test shapes
             from baseline import spatial_baseline
-            from config import TrainConfig  # late: config.py imports this file
             n = TrainConfig.branches  # as many centroids as the model has branches
-            test = make_toy_set(category, "test", n_shapes=100)
+            test = make_toy_set(category, "test", n_shapes=TrainConfig.n_test)
             print(f"  spatial baseline mIoU ({n} centroids, the default N): "
                   f"{spatial_baseline(data, test, n_centroids=n):.3f}")
 
