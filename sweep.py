@@ -133,9 +133,12 @@ def run_all(jobs: list, out_root: str, extra: list[str], parallel: int) -> list:
     return [read_one(job, out_root) for job in jobs]
 
 
-def baseline_of(category: str, n_branches: int) -> float:
-    train, test = load_data(TrainConfig(category=category))
-    return spatial_baseline(train, test, n_centroids=n_branches)
+def baseline_of(category: str, extra: list[str]) -> float:
+    """The spatial baseline on the runs' own shapes (their `--n-train`, `--n-test`, data seed),
+    with as many centroids as they have branches."""
+    cfg = parse_args([*extra, "--category", category])[0]
+    train, test = load_data(cfg)
+    return spatial_baseline(train, test, n_centroids=cfg.branches)
 
 
 def spread(values: list[float]) -> float:
@@ -188,16 +191,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if any(k < 1 for k in args.at_eras):
         ap.error("--at-eras: eras count from 1")
-    n_branches = TrainConfig.branches
-    if "--branches" in extra:
-        n_branches = int(extra[extra.index("--branches") + 1])
     jobs = [(c, s) for c in args.categories for s in args.seeds]
     try:
         runs = run_all(jobs, args.out, extra, args.parallel)
     except (ValueError, RuntimeError) as e:  # a run failed, or a reused folder does not fit
         print(f"sweep.py: {e}", file=sys.stderr, flush=True)
         return 1
-    baselines = {c: baseline_of(c, n_branches) for c in args.categories}
+    baselines = {c: baseline_of(c, extra) for c in args.categories}
     text = table(runs, baselines)
     print(f"\n{runs[0]['protocol']} test shapes; {len(args.seeds)} seeds per category\n{text}")
     if args.at_eras:

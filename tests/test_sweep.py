@@ -67,3 +67,16 @@ def test_the_table_at_earlier_eras_reads_each_runs_history(tmp_path):
     text = sweep.table_at_eras(runs, [2, 3, 4])
     # after era 2: mean of 0.7 and 0.9 = 0.8, sample sd 0.1414; no run has an era 4
     assert "| lamp | 0.800 ± 0.141 (0.700, 0.900) | 0.850 ± 0.071 (0.800, 0.900) | - |" in text
+
+
+def test_the_baseline_is_scored_on_the_runs_own_shapes_and_branch_count():
+    from baseline import spatial_baseline
+    from toy_data import make_toy_set
+
+    extra = ["--n-train", "6", "--n-test", "3", "--branches", "5", "--threads", "1"]
+    train = make_toy_set("table", "train", n_shapes=6)
+    test = make_toy_set("table", "test", n_shapes=3)
+    expected = spatial_baseline(train, test, n_centroids=5)
+    assert sweep.baseline_of("table", extra) == expected
+    # and not on the default-sized sets with the default N (a different score here)
+    assert sweep.baseline_of("table", ["--n-train", "6", "--n-test", "3"]) != expected
