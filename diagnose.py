@@ -1,7 +1,7 @@
 """Why a score is what it is: where a trained model's co-segmentation goes wrong.
 
 The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
-it the two ways that explained the toy runs of this project (README, "Reading it honestly"):
+it the three ways that explained the toy runs of this project (README, "Reading it honestly"):
 
 1. **By structure.** The toy shapes carry a structure id (`chair/arms/4legs`,
    `lamp/arc/cone`, ...). A structure that scores far below the others points at the data
@@ -12,6 +12,12 @@ it the two ways that explained the toy runs of this project (README, "Reading it
    (the metric counts a part as 1 only when absent from both prediction and truth). This
    counts those shapes and points, says which true parts the stray points lie on, and
    reads the existence P_i of the part's branches there.
+
+3. **Where the wrong points lie.** The confusion of true and predicted parts over all
+   points, and for each wrongly labelled point its distance to the nearest point that truly
+   carries the label it was given, in cells of the grid the run trained on: wrong points
+   within a cell or two of that part are a boundary that bleeds (a part's branch reaching
+   over its neighbour's edge), far ones are a branch that means another part there.
 
 It also prints the mIoU when the argmax ignores the branches a shape's own P_i says are
 absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's label
@@ -72,7 +78,51 @@ def optional_parts(truth: list, n_parts: int) -> list[int]:
     return [j for j in range(n_parts) if any(not (np.asarray(gt) == j).any() for gt in truth)]
 
 
-def print_diagnosis(model, test, depth: int | None) -> None:
+def confusion(predicted: list, truth: list, n_parts: int) -> np.ndarray:
+    """Point counts (K, K): row = the true part, column = the predicted part."""
+    counts = np.zeros((n_parts, n_parts), np.int64)
+    for pred, gt in zip(predicted, truth):
+        np.add.at(counts, (np.asarray(gt), np.asarray(pred)), 1)
+    return counts
+
+
+def wrong_point_distances(predicted: list, truth: list, points: list) -> np.ndarray:
+    """For every wrongly labelled point: the distance to the nearest point of the same shape
+    whose true part is the predicted one (inf if the shape lacks that part). (W,)"""
+    found = []
+    for pred, gt, xyz in zip(predicted, truth, points):
+        pred, gt, xyz = np.asarray(pred), np.asarray(gt), np.asarray(xyz, np.float64)
+        wrong = pred != gt
+        for j in np.unique(pred[wrong]):
+            here = xyz[wrong & (pred == j)]  # wrong points labelled j, (W_j, 3)
+            carriers = xyz[gt == j]  # points truly of part j, (Q_j, 3)
+            if len(carriers) == 0:
+                found.append(np.full(len(here), np.inf))
+                continue
+            d2 = ((here[:, None, :] - carriers[None, :, :]) ** 2).sum(-1)  # (W_j, Q_j)
+            found.append(np.sqrt(d2.min(axis=1)))
+    return np.concatenate(found) if found else np.zeros(0)
+
+
+def print_wrong_points(labels, test, cell: float) -> None:
+    names, truth = test.part_names, test.surface_labels
+    counts = confusion(labels.predicted, truth, len(names))
+    n_wrong, n_all = counts.sum() - np.trace(counts), counts.sum()
+    print(f"wrong points: {n_wrong} of {n_all} ({n_wrong / n_all:.1%}); "
+          "confusion (rows: true part, columns: predicted part):")
+    print("  " + " " * 8 + "".join(f"{n:>9s}" for n in names))
+    for name, row in zip(names, counts):
+        print(f"  {name:8s}" + "".join(f"{c:9d}" for c in row))
+    d = wrong_point_distances(labels.predicted, truth, test.surface_points)
+    near = d[np.isfinite(d)] / cell  # in cells of the training grid
+    if len(near):
+        print(f"  distance of a wrong point to its predicted part (in cells of 1/{round(1 / cell)}): "
+              f"median {np.median(near):.2f}; within 1 cell {(near <= 1).mean():.0%}, "
+              f"within 2 cells {(near <= 2).mean():.0%}; "
+              f"{len(d) - len(near)} on shapes that lack the predicted part")
+
+
+def print_diagnosis(model, test, depth: int | None, cell: float) -> None:
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
     iou = per_shape_part_iou(labels.predicted, truth, len(names))  # (S, K)
@@ -94,6 +144,7 @@ def print_diagnosis(model, test, depth: int | None) -> None:
                   f"on: {where}); P_i of its branches there: {low:.2f} to {high:.2f}")
         else:
             print()
+    print_wrong_points(labels, test, cell)
     gated = label_parts(model, test, existence_gate=PAPER_EXISTENCE_THRESHOLD)
     print(f"mIoU if the argmax ignored branches with P_i < {PAPER_EXISTENCE_THRESHOLD} "
           f"(a diagnostic, not the paper's rule): "
@@ -108,13 +159,13 @@ def main(argv=None) -> int:
                     help="group structure ids by their first DEPTH fields (default: all)")
     args = ap.parse_args(argv)
     try:
-        model, _, _, _, test = load_run(args.checkpoint, data=args.data)
+        model, cfg, _, _, test = load_run(args.checkpoint, data=args.data)
         if test is None or test.surface_labels is None:
             raise ValueError("the run has no labelled test shapes to diagnose")
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"diagnose.py: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print_diagnosis(model, test, args.depth)
+    print_diagnosis(model, test, args.depth, cell=1.0 / cfg.sample_resolution)
     return 0
 
 

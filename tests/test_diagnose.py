@@ -1,4 +1,4 @@
-"""diagnose.py: scores by structure, stray optional parts, and its command line."""
+"""diagnose.py: scores by structure, stray optional parts, wrong points, and its command line."""
 import numpy as np
 import pytest
 
@@ -31,13 +31,32 @@ def test_stray_points_are_counted_on_the_shapes_that_lack_the_part():
     assert diagnose.optional_parts(truth, 2) == [1]
 
 
+def test_confusion_counts_true_parts_by_row_and_predictions_by_column():
+    truth = [np.array([0, 0, 1]), np.array([1, 2])]
+    predicted = [np.array([0, 1, 1]), np.array([0, 2])]
+    assert diagnose.confusion(predicted, truth, 3).tolist() == [[1, 1, 0], [1, 1, 0], [0, 0, 1]]
+
+
+def test_a_wrong_point_is_measured_to_the_nearest_point_of_its_predicted_part():
+    # shape 0 on the x axis: part 0 at x = 0 and 0.1, part 1 at x = 0.4 and 0.5.
+    # The point at 0.4 is labelled 0: its nearest true part-0 point is at 0.1, 0.3 away.
+    # Shape 1 lacks part 2, which one of its points is labelled: infinitely far.
+    points = [np.array([[0.0, 0, 0], [0.1, 0, 0], [0.4, 0, 0], [0.5, 0, 0]]),
+              np.array([[0.0, 0, 0], [0.2, 0, 0]])]
+    truth = [np.array([0, 0, 1, 1]), np.array([0, 1])]
+    predicted = [np.array([0, 0, 0, 1]), np.array([0, 2])]
+    d = diagnose.wrong_point_distances(predicted, truth, points)
+    assert len(d) == 2 and np.isclose(np.sort(d)[0], 0.3) and np.isinf(np.sort(d)[1])
+    assert diagnose.wrong_point_distances(truth, truth, points).shape == (0,)
+
+
 def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, capsys):
     assert trainer.main(tiny_args(tmp_path, n_test=6)) == 0
     capsys.readouterr()
     assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--depth", "2"]) == 0
     out = capsys.readouterr().out
     assert "by structure" in out and "chair/" in out and "optional part 'arms'" in out
-    assert "not the paper's rule" in out
+    assert "not the paper's rule" in out and "confusion (rows: true part" in out
     assert diagnose.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("diagnose.py:") and len(err.splitlines()) == 1
