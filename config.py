@@ -136,7 +136,7 @@ class TrainConfig:
                     "iters_per_era", "eras", "batch_size", "iou_points_per_shape"]
         for name in positive:
             if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+                raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
         for name in ["seed", "data_seed", "log_every", "threads"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
@@ -158,12 +158,12 @@ class TrainConfig:
             raise ValueError(f"--outside-clamp must be in [0, 1) or 'none', got {self.outside_clamp}")
         for name in ("voxel_resolution", "sample_resolution"):
             if getattr(self, name) not in (16, 32, 64):
-                raise ValueError(f"--{name.replace('_', '-')} must be 16, 32 or 64, got {getattr(self, name)}")
+                raise ValueError(f"{option(name)} must be 16, 32 or 64, got {getattr(self, name)}")
         if self.sample_resolution > 16 and self.points_per_shape > self.sample_resolution ** 3:
             raise ValueError(f"--points-per-shape {self.points_per_shape} is more than the grid holds")
         for name in ("data", "test_data"):
             if getattr(self, name) and not os.path.isfile(getattr(self, name)):
-                raise ValueError(f"--{name.replace('_', '-')}: no such file {getattr(self, name)}")
+                raise ValueError(f"{option(name)}: no such file {getattr(self, name)}")
         if self.test_data and not self.data:
             raise ValueError("--test-data goes with --data (the toy data brings its own test split)")
         if not self.data and self.category not in CATEGORIES:
@@ -213,7 +213,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     ap = argparse.ArgumentParser(description="Train DAE-Net on toy shapes and print the test mIoU.")
     defaults = TrainConfig()
     for f in fields(TrainConfig):
-        default, flag = getattr(defaults, f.name), "--" + f.name.replace("_", "-")
+        default, flag = getattr(defaults, f.name), option(f.name)
         help_text = HELP.get(f.name, "see TrainConfig in config.py") + f" (default: {default})"
         if f.name == "device":
             ap.add_argument(flag, default=None, choices=["cpu", "cuda"], help="cuda when available")

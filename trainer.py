@@ -10,8 +10,9 @@ minima" and 3.4 "Training details"), and the project's main job.
      the network weights of the previous era."
 
 Fed by: `config.py` (the run's TrainConfig, from the command line by `config.parse_args`:
-each field is an option, `--paper` sets PAPER_SETTINGS) and `toy_data.py` (or `paper_data.py`), checked by `shapes.check_shape_set`
--> `branches.DAENet` -> `losses.total_loss`.
+each field is an option, `--paper` sets PAPER_SETTINGS) and `toy_data.py` (or
+`paper_data.py`), checked by `shapes.check_shape_set` -> `branches.DAENet` ->
+`losses.total_loss`.
 Feeds: `evaluate.py` (the test mIoU printed at the end) and the run folder through
 `checkpoints.py` (`checkpoint.pt`, `history.json`, `config.json`; also read back by `--resume`).
 
