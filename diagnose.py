@@ -104,7 +104,8 @@ def wrong_point_distances(predicted: list, truth: list, points: list) -> np.ndar
     return np.concatenate(found) if found else np.zeros(0)
 
 
-def print_wrong_points(labels, test, cell: float) -> None:
+def print_wrong_points(labels, test, resolution: int) -> None:
+    """`resolution`: the grid the run trained on (its sample_resolution); distances in its cells."""
     names, truth = test.part_names, test.surface_labels
     counts = confusion(labels.predicted, truth, len(names))
     n_wrong, n_all = counts.sum() - np.trace(counts), counts.sum()
@@ -114,15 +115,15 @@ def print_wrong_points(labels, test, cell: float) -> None:
     for name, row in zip(names, counts):
         print(f"  {name:8s}" + "".join(f"{c:9d}" for c in row))
     d = wrong_point_distances(labels.predicted, truth, test.surface_points)
-    near = d[np.isfinite(d)] / cell  # in cells of the training grid
+    near = d[np.isfinite(d)] * resolution  # in cells of the training grid (side 1 / resolution)
     if len(near):
-        print(f"  distance of a wrong point to its predicted part (in cells of 1/{round(1 / cell)}): "
+        print(f"  distance of a wrong point to its predicted part (in cells of 1/{resolution}): "
               f"median {np.median(near):.2f}; within 1 cell {(near <= 1).mean():.0%}, "
               f"within 2 cells {(near <= 2).mean():.0%}; "
               f"{len(d) - len(near)} on shapes that lack the predicted part")
 
 
-def print_diagnosis(model, test, depth: int | None, cell: float) -> None:
+def print_diagnosis(model, test, depth: int | None, resolution: int) -> None:
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
     iou = per_shape_part_iou(labels.predicted, truth, len(names))  # (S, K)
@@ -144,7 +145,7 @@ def print_diagnosis(model, test, depth: int | None, cell: float) -> None:
                   f"on: {where}); P_i of its branches there: {low:.2f} to {high:.2f}")
         else:
             print()
-    print_wrong_points(labels, test, cell)
+    print_wrong_points(labels, test, resolution)
     gated = label_parts(model, test, existence_gate=PAPER_EXISTENCE_THRESHOLD)
     print(f"mIoU if the argmax ignored branches with P_i < {PAPER_EXISTENCE_THRESHOLD} "
           f"(a diagnostic, not the paper's rule): "
@@ -165,7 +166,7 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"diagnose.py: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print_diagnosis(model, test, args.depth, cell=1.0 / cfg.sample_resolution)
+    print_diagnosis(model, test, args.depth, cfg.sample_resolution)
     return 0
 
 
