@@ -112,6 +112,11 @@ class TrainConfig:
     # paper trains in float32.
     bf16: bool = field(default_factory=lambda: not torch.cuda.is_available() and cpu_has_native_bf16())
     lr: float = 1e-3  # Adam learning rate; paper: 2e-4 (a fresh Adam each era, as the release)
+    # The learning rate at an era's last step as a fraction of `lr`, reached on a half cosine
+    # from `lr` at the era's first step (trainer.era_learning_rate); 1 = constant, as the
+    # paper and the release. Not in the paper: an era that ends on small steps ends on
+    # settled weights, which is what its keep/revert IoU judges.
+    era_lr_floor: float = 1.0
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
     # NOTE(official code): keep an era if (1 - IoU) < 1.05 (1 - IoU_kept), i.e. allow 5% more
@@ -150,6 +155,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not 0 < value < math.inf:
                 raise ValueError(f"{option(name)} must be a finite number > 0, got {value}")
+        if not 0 < self.era_lr_floor <= 1:  # a fraction of lr
+            raise ValueError(f"{option('era_lr_floor')} must be in (0, 1], got {self.era_lr_floor}")
         if self.minutes is not None and not self.minutes > 0:
             raise ValueError(f"--minutes must be > 0 (or 'none'), got {self.minutes}")
         if not 0 <= self.dead_threshold <= 1:  # a fraction of shapes

@@ -123,6 +123,16 @@ def keep_era(iou: float, kept_iou: float | None, tolerance: float) -> bool:
 
 
 # ----------------------------------------------------------------------------- training
+def era_learning_rate(step_in_era: int, era_length: int, lr: float, floor: float) -> float:
+    """The learning rate of step k (0-based) of an era of M steps, on a half cosine from lr
+    at k = 0 to floor * lr at k = M - 1 (TrainConfig.era_lr_floor; floor 1 = constant lr).
+
+        lr_k = lr * (floor + (1 - floor) * (1 + cos(pi * k / (M - 1))) / 2)
+    """
+    progress = step_in_era / max(era_length - 1, 1)
+    return lr * (floor + (1.0 - floor) * (1.0 + math.cos(math.pi * progress)) / 2.0)
+
+
 def step_precision(cfg: TrainConfig):
     """The forward pass of a training step: bfloat16 autocast with `bf16`, else float32."""
     if not cfg.bf16:
@@ -216,6 +226,9 @@ class Trainer:
                 raise FloatingPointError(self._not_finite_message(k, loss_value, terms))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if cfg.era_lr_floor != 1.0:
+                for group in optimizer.param_groups:
+                    group["lr"] = era_learning_rate(k, cfg.iters_per_era, cfg.lr, cfg.era_lr_floor)
             optimizer.step()
             self.step += 1
             for name, value in [("loss", loss_value), *terms.items()]:

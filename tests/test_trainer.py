@@ -54,6 +54,33 @@ def test_keep_rule_with_the_release_tolerance():
     assert not keep_era(0.805, 0.81, 1.0)  # without tolerance: only a better IoU is kept
 
 
+def test_era_learning_rate_falls_on_a_half_cosine_to_the_floor():
+    lr = trainer.era_learning_rate
+    assert lr(0, 5, 1e-3, 0.1) == pytest.approx(1e-3)  # the era's first step: lr
+    assert lr(2, 5, 1e-3, 0.1) == pytest.approx(0.55e-3)  # midway: (1 + 0.1) / 2 * lr
+    assert lr(4, 5, 1e-3, 0.1) == pytest.approx(0.1e-3)  # the last step: floor * lr
+    assert lr(1, 5, 1e-3, 0.1) == pytest.approx(1e-3 * (0.1 + 0.9 * (1 + 0.5 ** 0.5) / 2))
+    assert all(lr(k, 5, 1e-3, 1.0) == pytest.approx(1e-3) for k in range(5))  # floor 1: constant
+
+
+def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_changes_nothing(tmp_path, tiny_data):
+    seen = []
+    original = torch.optim.Adam.step
+    def spy(self, *a, **kw):
+        seen.append(self.param_groups[0]["lr"])
+        return original(self, *a, **kw)
+    torch.optim.Adam.step = spy
+    try:
+        tiny_trainer(tmp_path / "a", tiny_data, iters_per_era=3, era_lr_floor=0.5).run_era()
+        constant = tiny_trainer(tmp_path / "b", tiny_data, iters_per_era=3)
+        constant.run_era()
+    finally:
+        torch.optim.Adam.step = original
+    assert seen[:3] == pytest.approx([1e-3, 0.75e-3, 0.5e-3]) and seen[3:] == pytest.approx([1e-3] * 3)
+    with pytest.raises(ValueError, match="--era-lr-floor"):
+        TrainConfig(era_lr_floor=0.0).validate()
+
+
 def test_era_start_ages_and_revives(tmp_path, tiny_data):
     t = tiny_trainer(tmp_path, tiny_data)
     t.run_era()
