@@ -102,7 +102,10 @@ class TrainConfig:
     # --- optimisation and the training scheme (Section 3.3-3.4) ---
     iters_per_era: int = 1000  # M; paper: 125,000
     eras: int = 8  # K; paper: 2N = 32
-    minutes: float | None = 9.5  # wall-clock cap, checked at era boundaries; None = no cap
+    # Wall-clock cap from the program's start (making the data included), checked at era
+    # boundaries: no era starts that would end past it. 9.5 leaves half a minute of the main
+    # job's 10 for the final scores and figures (about 15 s). None = no cap.
+    minutes: float | None = 9.5
     batch_size: int = 16  # shapes per step; paper: 16
     # bfloat16 autocast for the training step's forward pass: matmuls and activations in
     # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a

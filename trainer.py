@@ -270,11 +270,14 @@ class Trainer:
         return (f"era {self.era + 1}, step {k + 1} of {self.cfg.iters_per_era}: the loss is "
                 f"{loss_value}, from {culprit}; {self._kept_note()}")
 
-    def fit(self) -> None:
+    def fit(self, started: float | None = None) -> None:
         """Run eras until cfg.eras (or the time budget), saving the run after each one. Raises
         Interrupted if `stop_requested` is set, FloatingPointError on a NaN or inf; either way
-        the checkpoint on disk is that of the last finished era."""
+        the checkpoint on disk is that of the last finished era. The budget `cfg.minutes`
+        counts from `started` (a time.time(); default now): `run` passes its own start, so
+        making the data counts too."""
         cfg, start = self.cfg, time.time()
+        budget_start = start if started is None else started
         write_json(asdict(cfg), os.path.join(self.dir, "config.json"))
         if self.history:  # resumed: a kill between the two writes below may have left it behind
             write_json(self.history, os.path.join(self.dir, "history.json"))
@@ -285,7 +288,8 @@ class Trainer:
             elapsed = time.time() - start
             done = self.era - first_era
             per_era = elapsed / done if done else 0.0
-            if cfg.minutes is not None and done and elapsed + per_era > 60 * cfg.minutes:
+            if cfg.minutes is not None and done and \
+                    time.time() - budget_start + per_era > 60 * cfg.minutes:
                 print(f"stopping after era {self.era}: another era would pass the "  # 1-based, as above
                       f"{cfg.minutes:g}-minute budget", flush=True)
                 break
@@ -391,7 +395,7 @@ def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
           f"({'bfloat16' if cfg.bf16 else 'float32'} steps), data ready in {time.time() - t0:.1f} s", flush=True)
     try:
         with stop_on_ctrl_c(trainer):
-            trainer.fit()
+            trainer.fit(started=t0)
     except (FloatingPointError, OSError) as e:  # a NaN, a full disk: the last checkpoint stays
         return fail(e)
     from evaluate import report  # late import: evaluate.py imports this file

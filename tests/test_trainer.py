@@ -166,6 +166,17 @@ def test_the_time_budget_stops_at_an_era_boundary_and_says_which(tmp_path, tiny_
     assert "era 1/3" in out and "stopping after era 1: another era would pass" in out
 
 
+def test_the_time_budget_counts_from_the_given_start(tmp_path, tiny_data, capsys):
+    import time
+    started = time.time() - 60  # a minute went into, say, making the data
+    t = tiny_trainer(tmp_path / "late", tiny_data, eras=3, minutes=1)
+    t.fit(started=started)
+    assert t.era == 1 and "stopping after era 1" in capsys.readouterr().out
+    t = tiny_trainer(tmp_path / "now", tiny_data, eras=3, minutes=1)
+    t.fit()  # counted from now, three tiny eras fit in a minute
+    assert t.era == 3
+
+
 def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
