@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, fields
 import torch
 
 from losses import ALPHA, BETA, SUM_WEIGHT
-from toy_data import CATEGORIES, DEFAULT_CATEGORY
+from toy_data import CATEGORIES, CELL_RULES, DEFAULT_CATEGORY
 
 # CPU flags (Linux's /proc/cpuinfo names) of native bfloat16 arithmetic: with either, oneDNN
 # runs bfloat16 matmuls in hardware and `--bf16` makes the toy step faster (README, "Speed
@@ -74,6 +74,10 @@ class TrainConfig:
     voxel_resolution: int = 16  # encoder input R; paper: 64. 16 trains best per CPU minute (FINDINGS.md)
     sample_resolution: int = 16  # grid the query points come from; paper release: 32 or 64
     points_per_shape: int = 512  # query points per shape per step; paper release: 2,048 at 32^3
+    # How a toy cell of V and of the query grid is filled (toy_data.CELL_RULES): "max" = any
+    # of its 64^3 sub-cells is inside (max-pooled, like the paper's data; parts grow by up
+    # to a cell), "centre" = its centre is inside (no growth).
+    toy_cells: str = "max"
     transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
     # --- network ---
     # N; paper: 16 (8 for categories with few parts). 12 segments the toy chairs and tables
@@ -176,6 +180,8 @@ class TrainConfig:
                 raise ValueError(f"{option(name)}: no such file {getattr(self, name)}")
         if self.test_data and not self.data:
             raise ValueError("--test-data goes with --data (the toy data brings its own test split)")
+        if self.toy_cells not in CELL_RULES:
+            raise ValueError(f"{option('toy_cells')} must be one of {list(CELL_RULES)}, got {self.toy_cells!r}")
         if not self.data and self.category not in CATEGORIES:
             raise ValueError(f"unknown toy category {self.category!r}; choose from {sorted(CATEGORIES)}")
 

@@ -44,6 +44,7 @@ CATEGORIES: dict[str, list[str]] = {
 DEFAULT_CATEGORY = "chair"  # four parts, one optional: the richest showcase
 SPLITS = ("train", "test")
 BASE_RESOLUTIONS = (32, 64)  # grids the primitives are evaluated on (paper: 64^3)
+CELL_RULES = ("max", "centre")  # how a coarse cell is filled (make_toy_set's `cells`)
 
 # Thinnest allowed primitive: 1.5 cells at 16^3 (1.5 / 16 ~ 0.094), so every part shows
 # up in the coarse grid a CPU run trains on. Shapes with a thinner primitive are redrawn.
@@ -321,16 +322,23 @@ def _check_choice(name, value, allowed):
 def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shapes: int = 256,
                  seed: int = 0, voxel_resolution: int = 16, sample_resolution: int = 16,
                  n_points: int = 2048, n_surface: int = 1024,
-                 base_resolution: int = 64) -> ShapeSet:
+                 base_resolution: int = 64, cells: str = "max") -> ShapeSet:
     """`n_shapes` toy shapes of one category. Shape i of a split depends only on
     (seed, split, category, i), so the same call is bit-identical and a smaller set is a
-    prefix of a larger one; train and test never share a random stream."""
+    prefix of a larger one; train and test never share a random stream.
+
+    `cells` says how a coarse cell (of the voxels V and of the query grid) is filled:
+    "max", occupied if any of its base_resolution^3 sub-cells is (max-pooled, so thin parts
+    survive; every part grows by up to one coarse cell), or "centre", occupied if its centre
+    is inside (no growth; MIN_THICKNESS keeps every part at least one cell centre thick at
+    16^3). Part labels and surface points do not depend on it."""
     _check_choice("category", category, CATEGORIES)
     _check_choice("split", split, SPLITS)
     _check_choice("base_resolution", base_resolution, BASE_RESOLUTIONS)
     below_base = [r for r in RESOLUTIONS if r <= base_resolution]
     _check_choice("voxel_resolution", voxel_resolution, below_base)
     _check_choice("sample_resolution", sample_resolution, below_base)
+    _check_choice("cells", cells, CELL_RULES)
     if not 1 <= n_points <= sample_resolution ** 3:
         raise ValueError(f"n_points must be in 1..{sample_resolution ** 3} "
                          f"(sample_resolution^3), got {n_points}")
@@ -345,10 +353,14 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
         fine = occupancy(prims, base_resolution)  # (Rb, Rb, Rb)
         voxels.append(max_pool_grid(fine, base_resolution // voxel_resolution))  # (R, R, R)
         sampled = max_pool_grid(fine, base_resolution // sample_resolution)  # (Rs, Rs, Rs)
-        cells = sample_query_cells(sampled, n_points, rng)  # (P,)
-        index = np.stack(np.unravel_index(cells, sampled.shape), axis=1)  # (P, 3)
+        queried = sample_query_cells(sampled, n_points, rng)  # (P,)
+        if cells == "centre":  # the same shapes and surface points: `rng` moved on as above
+            voxels[-1] = occupancy(prims, voxel_resolution)  # (R, R, R)
+            sampled = occupancy(prims, sample_resolution)  # (Rs, Rs, Rs)
+            queried = sample_query_cells(sampled, n_points, np.random.default_rng([*stream, i, 1]))
+        index = np.stack(np.unravel_index(queried, sampled.shape), axis=1)  # (P, 3)
         points.append(cell_centres(index, sample_resolution))  # (P, 3)
-        values.append(sampled.reshape(-1)[cells])  # (P,)
+        values.append(sampled.reshape(-1)[queried])  # (P,)
         q, labels = sample_surface(prims, n_surface, rng)  # (Q, 3), (Q,)
         surface_points.append(q)
         surface_labels.append(labels)
