@@ -96,6 +96,33 @@ def test_coarser_grids_are_max_pooled():
         assert coarse.voxels[s].numpy()[cells[:, 0], cells[:, 1], cells[:, 2]].all()
 
 
+def test_a_cell_filled_by_its_centre_does_not_grow_the_part():
+    # A 0.3-wide cube at the origin: 4 of the 16^3 cell centres per axis lie inside
+    # (|x| = 1/32, 3/32 < 0.15; 5/32 > 0.15), but max-pooling from 64^3 fills 6 per axis, as
+    # the 64^3 sub-cells just inside x = 0.15 reach into the next coarse cell.
+    cube = [box((0, 0, 0), (0.3, 0.3, 0.3), 0)]
+    assert toy_data.occupancy(cube, 16).sum() == 4 ** 3
+    assert max_pool_grid(toy_data.occupancy(cube, 64), 4).sum() == 6 ** 3
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_centre_filled_cells_keep_the_shapes_and_the_queries_consistent(category):
+    pooled = make_toy_set(category, **SMALL)
+    centre = make_toy_set(category, **SMALL, cells="centre")
+    for a, b in zip(pooled.surface_points, centre.surface_points):  # the same shapes, scored alike
+        assert np.array_equal(a, b)
+    assert all(np.array_equal(a, b) for a, b in zip(pooled.surface_labels, centre.surface_labels))
+    assert centre.voxels.sum() < pooled.voxels.sum()  # no growth
+    assert (centre.voxels <= pooled.voxels).float().mean() > 0.99  # and (nearly) inside it
+    for s in range(len(centre)):  # V[p] is still V at the query cell
+        cells = _cells(centre.points[s].numpy(), 16)
+        looked_up = centre.voxels[s].numpy()[cells[:, 0], cells[:, 1], cells[:, 2]]
+        assert np.array_equal(looked_up, centre.values[s].numpy())
+        assert centre.voxels[s].sum() > 0
+    with pytest.raises(ValueError, match="cells"):
+        make_toy_set(category, **SMALL, cells="mean")
+
+
 @pytest.mark.parametrize("category", list(CATEGORIES))
 def test_surface_points_lie_on_the_outer_surface(category):
     data = make_toy_set(category, voxel_resolution=64, sample_resolution=16, **SMALL)

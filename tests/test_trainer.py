@@ -192,6 +192,12 @@ def test_bad_options_exit_with_status_2(capsys):
     with pytest.raises(SystemExit) as e:
         trainer.main(["--category", "spaceship"])
     assert e.value.code == 2 and "unknown toy category" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        trainer.main(["--toy-cells", "mean"])
+    assert e.value.code == 2 and "--toy-cells must be one of ['max', 'centre']" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        trainer.main(["--era-lr-floor", "1.5"])
+    assert e.value.code == 2 and "--era-lr-floor must be in (0, 1]" in capsys.readouterr().err
 
 
 SAMPLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared",
