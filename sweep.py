@@ -141,8 +141,11 @@ def baseline_of(category: str, extra: list[str]) -> float:
     return spatial_baseline(train, test, n_centroids=cfg.branches)
 
 
-def spread(values: list[float]) -> float:
-    return statistics.stdev(values) if len(values) > 1 else 0.0
+def mean_and_spread(values: list[float]) -> str:
+    """"0.850 ± 0.071" (mean ± sample sd over seeds); one value alone, which has no spread."""
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"
 
 
 def table(runs: list[dict], baselines: dict[str, float]) -> str:
@@ -153,8 +156,8 @@ def table(runs: list[dict], baselines: dict[str, float]) -> str:
         m = [r["miou"] for r in rows]
         post = [r["miou_post"] for r in rows if r["miou_post"] is not None]
         minutes = statistics.mean(r["minutes"] for r in rows)
-        post_text = f"{statistics.mean(post):.3f} ± {spread(post):.3f}" if post else "-"
-        lines.append(f"| {cat} | {statistics.mean(m):.3f} ± {spread(m):.3f} | "
+        post_text = mean_and_spread(post) if post else "-"
+        lines.append(f"| {cat} | {mean_and_spread(m)} | "
                      f"{', '.join(f'{v:.3f}' for v in m)} | {post_text} | {base:.3f} | {minutes:.1f} |")
     return "\n".join(lines)
 
@@ -169,7 +172,7 @@ def table_at_eras(runs: list[dict], eras: list[int]) -> str:
         for k in eras:
             m = [r["miou_by_era"][k - 1] for r in runs if r["category"] == cat
                  and len(r["miou_by_era"]) >= k and r["miou_by_era"][k - 1] is not None]
-            cells.append(f"{statistics.mean(m):.3f} ± {spread(m):.3f} ({', '.join(f'{v:.3f}' for v in m)})"
+            cells.append(f"{mean_and_spread(m)} ({', '.join(f'{v:.3f}' for v in m)})"
                          if m else "-")
         lines.append(f"| {cat} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

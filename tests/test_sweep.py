@@ -22,6 +22,8 @@ def test_finished_runs_are_read_not_trained_and_tabled(tmp_path):
     text = sweep.table(runs, {"chair": 0.5})
     # mean 0.85, sample sd of (0.8, 0.9) = 0.0707
     assert "| chair | 0.850 ± 0.071 | 0.800, 0.900 | 0.900 ± 0.071 | 0.500 | 6.0 |" in text
+    # one seed has no spread: its mean is shown alone, not as "± 0.000"
+    assert "| chair | 0.800 | 0.800 | 0.850 | 0.500 | 6.0 |" in sweep.table(runs[:1], {"chair": 0.5})
 
 
 def test_a_finished_run_with_other_settings_is_refused_not_reused(tmp_path):
