@@ -141,11 +141,15 @@ def baseline_of(category: str, extra: list[str]) -> float:
     return spatial_baseline(train, test, n_centroids=cfg.branches)
 
 
+def spread(values: list[float]) -> float:
+    return statistics.stdev(values) if len(values) > 1 else 0.0
+
+
 def mean_and_spread(values: list[float]) -> str:
     """"0.850 ± 0.071" (mean ± sample sd over seeds); one value alone, which has no spread."""
     if len(values) == 1:
         return f"{values[0]:.3f}"
-    return f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"
+    return f"{statistics.mean(values):.3f} ± {spread(values):.3f}"
 
 
 def table(runs: list[dict], baselines: dict[str, float]) -> str:
