@@ -76,7 +76,8 @@ class TrainConfig:
     points_per_shape: int = 512  # query points per shape per step; paper release: 2,048 at 32^3
     # How a toy cell of V and of the query grid is filled (toy_data.CELL_RULES): "max" = any
     # of its 64^3 sub-cells is inside (max-pooled, like the paper's data; parts grow by up
-    # to a cell), "centre" = its centre is inside (no growth).
+    # to a cell), "centre" = its centre is inside (no growth; it trained chairs worse,
+    # README "What was tried").
     toy_cells: str = "max"
     transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
     # --- network ---
@@ -122,7 +123,8 @@ class TrainConfig:
     # The learning rate at an era's last step as a fraction of `lr`, reached on a half cosine
     # from `lr` at the era's first step (trainer.era_learning_rate); 1 = constant, as the
     # paper and the release. Not in the paper: an era that ends on small steps ends on
-    # settled weights, which is what its keep/revert IoU judges.
+    # settled weights, which is what its keep/revert IoU judges. 0.1 trained chairs worse
+    # and tables no better (README, "What was tried").
     era_lr_floor: float = 1.0
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
