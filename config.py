@@ -109,7 +109,7 @@ class TrainConfig:
     eras: int = 8  # K; paper: 2N = 32
     # Wall-clock cap from the program's start (making the data included), checked at era
     # boundaries: no era starts that would end past it. 9.5 leaves half a minute of the main
-    # job's 10 for the final scores and figures (about 15 s). None = no cap.
+    # job's 10 for the final scores and figures (under 10 s in the quick start). None = no cap.
     minutes: float | None = 9.5
     batch_size: int = 16  # shapes per step; paper: 16
     # bfloat16 autocast for the training step's forward pass: matmuls and activations in
