@@ -1,6 +1,7 @@
 """trainer.py: revive at era start, keep or revert at era end, the run folder and --resume."""
 import json
 import os
+import time
 
 import pytest
 import torch
@@ -63,19 +64,15 @@ def test_era_learning_rate_falls_on_a_half_cosine_to_the_floor():
     assert all(lr(k, 5, 1e-3, 1.0) == pytest.approx(1e-3) for k in range(5))  # floor 1: constant
 
 
-def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_changes_nothing(tmp_path, tiny_data):
-    seen = []
-    original = torch.optim.Adam.step
+def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_keeps_it_constant(
+        tmp_path, tiny_data, monkeypatch):
+    seen, original = [], torch.optim.Adam.step
     def spy(self, *a, **kw):
         seen.append(self.param_groups[0]["lr"])
         return original(self, *a, **kw)
-    torch.optim.Adam.step = spy
-    try:
-        tiny_trainer(tmp_path / "a", tiny_data, iters_per_era=3, era_lr_floor=0.5).run_era()
-        constant = tiny_trainer(tmp_path / "b", tiny_data, iters_per_era=3)
-        constant.run_era()
-    finally:
-        torch.optim.Adam.step = original
+    monkeypatch.setattr(torch.optim.Adam, "step", spy)
+    tiny_trainer(tmp_path / "a", tiny_data, iters_per_era=3, era_lr_floor=0.5).run_era()
+    tiny_trainer(tmp_path / "b", tiny_data, iters_per_era=3).run_era()
     assert seen[:3] == pytest.approx([1e-3, 0.75e-3, 0.5e-3]) and seen[3:] == pytest.approx([1e-3] * 3)
     with pytest.raises(ValueError, match="--era-lr-floor"):
         TrainConfig(era_lr_floor=0.0).validate()
@@ -167,7 +164,6 @@ def test_the_time_budget_stops_at_an_era_boundary_and_says_which(tmp_path, tiny_
 
 
 def test_the_time_budget_counts_from_the_given_start(tmp_path, tiny_data, capsys):
-    import time
     started = time.time() - 60  # a minute went into, say, making the data
     t = tiny_trainer(tmp_path / "late", tiny_data, eras=3, minutes=1)
     t.fit(started=started)
@@ -185,19 +181,16 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     assert "no checkpoint at" in err and "not a readable DAE-Net checkpoint" in err
 
 
-def test_bad_options_exit_with_status_2(capsys):
+@pytest.mark.parametrize("args, message", [
+    (["--branches", "0"], "branches"),
+    (["--category", "spaceship"], "unknown toy category"),
+    (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre']"),
+    (["--era-lr-floor", "1.5"], "--era-lr-floor must be in (0, 1]"),
+])
+def test_bad_options_exit_with_status_2(capsys, args, message):
     with pytest.raises(SystemExit) as e:
-        trainer.main(["--branches", "0"])
-    assert e.value.code == 2 and "branches" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:
-        trainer.main(["--category", "spaceship"])
-    assert e.value.code == 2 and "unknown toy category" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:
-        trainer.main(["--toy-cells", "mean"])
-    assert e.value.code == 2 and "--toy-cells must be one of ['max', 'centre']" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:
-        trainer.main(["--era-lr-floor", "1.5"])
-    assert e.value.code == 2 and "--era-lr-floor must be in (0, 1]" in capsys.readouterr().err
+        trainer.main(args)
+    assert e.value.code == 2 and message in capsys.readouterr().err
 
 
 SAMPLE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared",
