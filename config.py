@@ -77,7 +77,8 @@ class TrainConfig:
     # How a toy cell of V and of the query grid is filled (toy_data.CELL_RULES): "max" = any
     # of its 64^3 sub-cells is inside (max-pooled, like the paper's data; parts grow by up
     # to a cell), "centre" = its centre is inside (no growth; it trained chairs worse,
-    # README "What was tried").
+    # README "What was tried"), "fraction" = V and the query cells as "max", each V[p] the
+    # share of its cell inside (a soft target; not the paper's binary data).
     toy_cells: str = "max"
     transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
     # --- network ---

@@ -43,13 +43,23 @@ def max_pool_grid(grid, factor):
     return grid.reshape(n, factor, n, factor, n, factor).max(axis=(1, 3, 5))  # (n, n, n)
 
 
+def mean_pool_grid(grid, factor):
+    """(R, R, R) -> (R/f, R/f, R/f) float32: the fraction of each coarse cell's fine cells that
+    are occupied."""
+    R = grid.shape[0]
+    n = R // factor
+    return grid.reshape(n, factor, n, factor, n, factor).mean(axis=(1, 3, 5), dtype=np.float32)
+
+
 # ----------------------------------------------------------------------------- data set
 @dataclass
 class ShapeSet(torch.utils.data.Dataset):
     """A collection of shapes in BAE-Net's layout; also what the paper-data reader returns."""
     voxels: torch.Tensor  # (S, R, R, R) float32 in {0, 1}, axes x, y, z: the encoder's input V
     points: torch.Tensor  # (S, P, 3) float32 query points p in [-0.5, 0.5]^3, columns x, y, z
-    values: torch.Tensor  # (S, P) float32 occupancies V[p] in {0, 1}
+    # (S, P) float32 occupancies V[p] in {0, 1}; the toy data's `cells="fraction"` gives the
+    # fraction of the cell inside instead, in [0, 1] (toy_data.make_toy_set)
+    values: torch.Tensor
     surface_points: list | None  # per shape (Q_s, 3) float32 labelled surface points, or None
     surface_labels: list | None  # per shape (Q_s,) int64 part labels in 0..K-1, or None
     part_names: list | None  # the K part names, or None
@@ -131,7 +141,8 @@ def _check_voxels(voxels, where: str, resolution: int | None) -> None:
 
 
 def _check_queries(points, values, n_shapes: int, where: str) -> None:
-    """Points (S, P, 3) finite and inside the cube, values (S, P) binary."""
+    """Points (S, P, 3) finite and inside the cube, values (S, P) in [0, 1] (0 or 1 for the
+    paper's data; fractions of a cell for the toy data's `cells="fraction"`)."""
     _check_tensor(points, "query points", where, 3)
     _check_tensor(values, "values", where, 2)
     if points.shape[0] != n_shapes or points.shape[2] != 3 or points.shape[1] == 0:
@@ -146,9 +157,12 @@ def _check_queries(points, values, n_shapes: int, where: str) -> None:
             s, p, _ = outside.nonzero()[0].tolist()
             raise ValueError(f"{where}: query point {p} of shape {start + s} is "
                              f"{chunk[s, p].tolist()}, outside [-0.5, 0.5]^3 (or not finite)")
-    bad = _first_non_binary(values)
-    if bad is not None:
-        raise ValueError(f"{where}: values must be 0 or 1, shape {bad[0]} holds {bad[1]}")
+    for start, chunk in _chunks(values):
+        outside = ~((chunk >= 0) & (chunk <= 1))  # (s, P); NaN counts as outside
+        if outside.any():
+            s, p = outside.nonzero()[0].tolist()
+            raise ValueError(f"{where}: values must lie in [0, 1] (occupancies), shape {start + s} "
+                             f"holds {float(chunk[s, p])}")
 
 
 def _check_surface(shapes: ShapeSet, where: str) -> None:

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from primitives import INSIDE_MARGIN, Primitive, box, cylinder, ellipsoid, frustum, rotated
-from shapes import RESOLUTIONS, ShapeSet, cell_centres, max_pool_grid
+from shapes import RESOLUTIONS, ShapeSet, cell_centres, max_pool_grid, mean_pool_grid
 
 CATEGORIES: dict[str, list[str]] = {
     "chair": ["seat", "back", "legs", "arms"],
@@ -44,7 +44,7 @@ CATEGORIES: dict[str, list[str]] = {
 DEFAULT_CATEGORY = "chair"  # four parts, one optional: the richest showcase
 SPLITS = ("train", "test")
 BASE_RESOLUTIONS = (32, 64)  # grids the primitives are evaluated on (paper: 64^3)
-CELL_RULES = ("max", "centre")  # how a coarse cell is filled (make_toy_set's `cells`)
+CELL_RULES = ("max", "centre", "fraction")  # how a coarse cell is filled (make_toy_set's `cells`)
 
 # Thinnest allowed primitive: 1.5 cells at 16^3 (1.5 / 16 ~ 0.094), so every part shows
 # up in the coarse grid a CPU run trains on. Shapes with a thinner primitive are redrawn.
@@ -329,9 +329,12 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
 
     `cells` says how a coarse cell (of the voxels V and of the query grid) is filled:
     "max", occupied if any of its base_resolution^3 sub-cells is (max-pooled, so thin parts
-    survive; every part grows by up to one coarse cell), or "centre", occupied if its centre
+    survive; every part grows by up to one coarse cell), "centre", occupied if its centre
     is inside (no growth; MIN_THICKNESS keeps every part at least one cell centre thick at
-    16^3). Part labels and surface points do not depend on it."""
+    16^3), or "fraction": V and the query cells as "max", but each query value V[p] is the
+    fraction of the cell's sub-cells that are inside, in [0, 1] (a soft target whose 0.5
+    level lies on the true surface, not up to a cell outside it). Part labels and surface
+    points do not depend on it."""
     _check_choice("category", category, CATEGORIES)
     _check_choice("split", split, SPLITS)
     _check_choice("base_resolution", base_resolution, BASE_RESOLUTIONS)
@@ -358,6 +361,8 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
             voxels[-1] = occupancy(prims, voxel_resolution)  # (R, R, R)
             sampled = occupancy(prims, sample_resolution)  # (Rs, Rs, Rs)
             queried = sample_query_cells(sampled, n_points, np.random.default_rng([*stream, i, 1]))
+        if cells == "fraction":  # the same V and query cells as "max"; only V[p] changes
+            sampled = mean_pool_grid(fine, base_resolution // sample_resolution)  # (Rs, Rs, Rs)
         index = np.stack(np.unravel_index(queried, sampled.shape), axis=1)  # (P, 3)
         points.append(cell_centres(index, sample_resolution))  # (P, 3)
         values.append(sampled.reshape(-1)[queried])  # (P,)

@@ -78,9 +78,9 @@ def _empty_shape(shapes):
     return _with(shapes, voxels=voxels)
 
 
-def _set_value(shapes):
+def _set_value(shapes, value):
     values = shapes.values.clone()
-    values[1, 5] = 0.3
+    values[1, 5] = value
     return _with(shapes, values=values)
 
 
@@ -109,7 +109,9 @@ BAD_SETS = {
     "NaN point": (lambda s: _set_point(s, 0, float("nan")), "outside [-0.5, 0.5]^3 (or not finite)"),
     "fewer shapes of points": (lambda s: _with(s, points=s.points[:7], values=s.values[:7]), "(8, P, 3)"),
     "values of other points": (lambda s: _with(s, values=s.values[:, :-1]), "to match the query points"),
-    "non-binary value": (_set_value, "values must be 0 or 1, shape 1 holds 0.3"),
+    "value above 1": (lambda s: _set_value(s, 255.0), "values must lie in [0, 1] (occupancies), shape 1 holds 255.0"),
+    "negative value": (lambda s: _set_value(s, -0.5), "shape 1 holds -0.5"),
+    "NaN value": (lambda s: _set_value(s, float("nan")), "shape 1 holds nan"),
     "labels shorter than points": (_short_labels, "shape 3 has 64 surface points but labels of shape (63,)"),
     "label beyond the parts": (lambda s: _label(s, 4), "integers in 0..3 (4 parts"),
     "negative label": (lambda s: _label(s, -1), "in -1..3"),
@@ -124,6 +126,8 @@ def test_toy_sets_pass_the_check(data):
         check_shape_set(shapes, "toy", voxel_resolution=16)
     # round-off just outside the cube is tolerated
     check_shape_set(_set_point(data[0], 0, 0.5 + 1e-6), "toy")
+    # a fraction of a cell is an occupancy too (toy_data's cells="fraction")
+    check_shape_set(_set_value(data[0], 0.3), "toy")
 
 
 @pytest.mark.parametrize("case", list(BAD_SETS))

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import toy_data
-from shapes import cell_centres, max_pool_grid
+from shapes import cell_centres, max_pool_grid, mean_pool_grid
 from toy_data import CATEGORIES, box, cylinder, ellipsoid, frustum, make_toy_set
 
 SMALL = dict(n_shapes=4, n_points=512, n_surface=256)  # a few shapes: each call ~50 ms
@@ -103,6 +103,32 @@ def test_a_cell_filled_by_its_centre_does_not_grow_the_part():
     cube = [box((0, 0, 0), (0.3, 0.3, 0.3), 0)]
     assert toy_data.occupancy(cube, 16).sum() == 4 ** 3
     assert max_pool_grid(toy_data.occupancy(cube, 64), 4).sum() == 6 ** 3
+
+
+def test_a_fraction_filled_cell_holds_the_share_of_it_inside():
+    # The same 0.3 cube: its 64^3 sub-cells inside are 22..41 per axis, so the coarse cells
+    # 5 and 10 hold 2 of their 4 sub-cells per axis and 6..9 all 4.
+    fraction = mean_pool_grid(toy_data.occupancy([box((0, 0, 0), (0.3, 0.3, 0.3), 0)], 64), 4)
+    per_axis = np.zeros(16)
+    per_axis[5:11] = [0.5, 1, 1, 1, 1, 0.5]
+    expected = per_axis[:, None, None] * per_axis[None, :, None] * per_axis[None, None, :]
+    assert fraction.dtype == np.float32 and np.array_equal(fraction, expected)
+    assert fraction[5, 5, 5] == 0.125 and fraction[5, 7, 7] == 0.5 and fraction[7, 7, 7] == 1
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_fraction_filled_cells_change_only_the_query_values(category):
+    pooled = make_toy_set(category, **SMALL)
+    fraction = make_toy_set(category, **SMALL, cells="fraction")
+    for name in ("voxels", "points"):  # the encoder's V and the query cells are max's
+        assert torch.equal(getattr(pooled, name), getattr(fraction, name)), name
+    assert all(np.array_equal(a, b) for a, b in zip(pooled.surface_points, fraction.surface_points))
+    assert all(np.array_equal(a, b) for a, b in zip(pooled.surface_labels, fraction.surface_labels))
+    v, binary = fraction.values, pooled.values
+    assert torch.equal(v > 0, binary > 0)  # a cell with any sub-cell inside, as max-pooled
+    assert ((v >= 0) & (v <= 1)).all()
+    assert ((v > 0) & (v < 1)).float().mean() > 0.1  # the near-surface cells are partial
+    assert (v == 1).any()
 
 
 @pytest.mark.parametrize("category", list(CATEGORIES))
