@@ -1,11 +1,19 @@
-"""The spatial baseline: a segmentation that learns nothing about parts.
+"""The two reference scores every mIoU is read between: the spatial baseline (a segmentation
+that learns nothing about parts) and the resolution ceiling (what the training grid allows).
 
-Every mIoU in this project is read next to this number. k-means over the training shapes'
+Every mIoU in this project is read next to the baseline. k-means over the training shapes'
 labelled surface points gives N fixed centroids in space; each test point is labelled with
 its nearest centroid, as if the centroids were DAE-Net's N branches; then the same
 branch -> part labelling and mIoU as the paper's Section 4.1 (`metrics.assign_labels`,
 `metrics.mean_iou`). If a data set lets this score high, its parts sit at fixed places
 and a high mIoU of DAE-Net there says little.
+
+The ceiling (toy data only, where each part's primitives are known): a network trained on
+R^3 cells sees each part only through the cells, so even a perfect learner of every part's
+own cells (its occupancy interpolated between cell centres, the part with the highest value
+taking a surface point, ties at random) mislabels points near where parts meet. With
+max-pooled cells every part grows by up to a cell, so such points are a coin flip. No
+DAE-Net run at that resolution can be expected above this number.
 
 Fed by: a `ShapeSet` (`toy_data.py`, `paper_data.py`) with labelled surface points.
 Consumed by: `toy_data.py`'s summary, the README's tables, `evaluate.py`'s report.
@@ -14,8 +22,12 @@ Consumed by: `toy_data.py`'s summary, the README's tables, `evaluate.py`'s repor
 from __future__ import annotations
 
 import numpy as np
+import torch
+from torch.nn import functional as F
 
 from metrics import CHUNK_CELLS, apply_mapping, assign_labels, mean_iou
+from shapes import max_pool_grid, mean_pool_grid
+from toy_data import CATEGORIES, draw_shape, make_toy_set, occupancy, shape_stream
 
 # k-means of the spatial baseline: Lloyd iterations stop when no point changes centroid,
 # or after this many (k-means on a few 3D blobs converges in tens of iterations).
@@ -95,3 +107,55 @@ def spatial_baseline(train, test, n_centroids: int = 8, seed: int = 0) -> float:
     mapping = assign_labels(branch_of_point, test.surface_labels, n_centroids, n_parts)
     predicted = apply_mapping(branch_of_point, mapping)
     return mean_iou(predicted, test.surface_labels, n_parts)
+
+
+# ----------------------------------------------------------------------------- the ceiling
+# Exact ties between parts (both cells full) are broken by noise this small, i.e. at random:
+# a learner that sees two parts fill the same cells has nothing to prefer one by.
+TIE_NOISE = 1e-6
+TOY_BASE_RESOLUTION = 64  # toy_data's default grid, from which coarser cells are filled
+
+
+def part_grids(prims, n_parts: int, resolution: int, cells: str = "max") -> np.ndarray:
+    """(K, R, R, R) float32: each part's own R^3 cells, filled by toy_data's `cells` rule
+    ("max": any 64^3 sub-cell inside; "fraction": the share inside; "centre": the centre)."""
+    grids = np.zeros((n_parts,) + (resolution,) * 3, dtype=np.float32)
+    factor = TOY_BASE_RESOLUTION // resolution
+    for k in range(n_parts):
+        part = [p for p in prims if p.label == k]
+        if not part:
+            continue
+        if cells == "centre":
+            grids[k] = occupancy(part, resolution)
+        elif cells == "fraction":
+            grids[k] = mean_pool_grid(occupancy(part, TOY_BASE_RESOLUTION), factor)
+        else:
+            grids[k] = max_pool_grid(occupancy(part, TOY_BASE_RESOLUTION), factor)
+    return grids
+
+
+def ideal_labels(grids: np.ndarray, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(Q,) for each point (Q, 3) in [-0.5, 0.5]^3 the part whose grid (K, R, R, R), trilinearly
+    interpolated between cell centres (empty beyond the outer ones), is highest."""
+    # grid_sample reads its grid's last axis as (W, H, D), i.e. our (z, y, x); with
+    # align_corners=False, -1 and 1 are the outer faces of the cube, world -0.5 and 0.5.
+    where = torch.from_numpy(2.0 * np.asarray(points, np.float32)[:, ::-1].copy()).view(1, -1, 1, 1, 3)
+    values = F.grid_sample(torch.from_numpy(grids)[None], where, mode="bilinear",
+                           padding_mode="zeros", align_corners=False)  # (1, K, Q, 1, 1)
+    values = values.view(len(grids), -1).numpy()  # (K, Q)
+    return (values + TIE_NOISE * rng.random(values.shape)).argmax(axis=0)
+
+
+def resolution_ceiling(category: str, n_shapes: int = 100, resolution: int = 16,
+                       cells: str = "max", split: str = "test", seed: int = 0) -> float:
+    """The mIoU of `ideal_labels` on a toy split's labelled surface points, each part's cells
+    filled by `cells` at `resolution`: the points a run with `--sample-resolution resolution`
+    is scored on (make_toy_set's defaults otherwise, as `trainer.load_data` calls it)."""
+    shapes = make_toy_set(category, split, n_shapes, seed, sample_resolution=resolution, cells=cells)
+    stream, n_parts = shape_stream(category, split, seed), len(CATEGORIES[category])
+    rng = np.random.default_rng(seed)
+    predicted = []
+    for i, points in enumerate(shapes.surface_points):
+        prims, _ = draw_shape(category, np.random.default_rng([*stream, i]))
+        predicted.append(ideal_labels(part_grids(prims, n_parts, resolution, cells), points, rng))
+    return mean_iou(predicted, shapes.surface_labels, n_parts)

@@ -319,6 +319,11 @@ def _check_choice(name, value, allowed):
         raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
 
 
+def shape_stream(category: str, split: str, seed: int) -> tuple[int, int, int]:
+    """The random stream of a split: shape i is drawn by default_rng([*stream, i])."""
+    return seed, SPLITS.index(split), list(CATEGORIES).index(category)
+
+
 def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shapes: int = 256,
                  seed: int = 0, voxel_resolution: int = 16, sample_resolution: int = 16,
                  n_points: int = 2048, n_surface: int = 1024,
@@ -349,10 +354,10 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
         raise ValueError("n_shapes and n_surface must be >= 1 and seed >= 0, "
                          f"got {n_shapes}, {n_surface}, {seed}")
     voxels, points, values, surface_points, surface_labels, structures = [], [], [], [], [], []
-    stream = (seed, SPLITS.index(split), list(CATEGORIES).index(category))
+    stream = shape_stream(category, split, seed)
     for i in range(n_shapes):
         rng = np.random.default_rng([*stream, i])
-        prims, structure = draw_shape(category, rng)
+        prims, structure = draw_shape(category, rng)  # the first draws of shape i's stream
         fine = occupancy(prims, base_resolution)  # (Rb, Rb, Rb)
         voxels.append(max_pool_grid(fine, base_resolution // voxel_resolution))  # (R, R, R)
         sampled = max_pool_grid(fine, base_resolution // sample_resolution)  # (Rs, Rs, Rs)
@@ -399,12 +404,18 @@ def _summary(with_baseline):
             test = make_toy_set(category, "test", n_shapes=TrainConfig.n_test)
             print(f"  spatial baseline mIoU ({n} centroids, the default N): "
                   f"{spatial_baseline(data, test, n_centroids=n):.3f}")
+            from baseline import resolution_ceiling
+            R = TrainConfig.sample_resolution  # the grid the runs train on
+            ceilings = {rule: resolution_ceiling(category, TrainConfig.n_test, R, rule) for rule in CELL_RULES}
+            print(f"  resolution ceiling at {R}^3 (an ideal learner of each part's cells, "
+                  f"baseline.resolution_ceiling): " + ", ".join(
+                      f"{ceilings[rule]:.3f} with {rule} cells" for rule in CELL_RULES))
 
 
 if __name__ == "__main__":
     import argparse
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--baseline", action="store_true",
-                        help="also score the spatial baseline (~15 s a category)")
+                        help="also score the spatial baseline and the resolution ceiling (~1 min a category)")
     torch.set_num_threads(1)
     _summary(parser.parse_args().baseline)

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import baseline as ev
+from primitives import box
 
 def test_kmeans_finds_two_blobs():
     rng = np.random.default_rng(0)
@@ -44,3 +45,37 @@ def test_spatial_baseline_low_when_labels_random():
     assert ev.spatial_baseline(train, test, n_centroids=8, seed=0) < 0.35
 
 
+
+
+# Two boxes stacked at y = 0.045, part 0 below and part 1 above. At 16^3 the cell 8 of y
+# (y in [0, 0.0625]) holds 64^3 sub-cells 32..35 (centres 0.0078 + 0.0156 k): 32-34 are
+# part 0's, 35 part 1's. Max-pooled, both parts fill cell 8; as fractions, 3/4 and 1/4.
+JUNCTION = 0.045
+STACK = [box((0, (-0.4 + JUNCTION) / 2, 0), (0.4, 0.4 + JUNCTION, 0.4), 0),
+         box((0, (0.4 + JUNCTION) / 2, 0), (0.4, 0.4 - JUNCTION, 0.4), 1)]
+# On the side face x = 0.2: far below, far above, and 0.01 below the junction (between the
+# centres of y-cells 8 and 9, 0.94 of the way to cell 8's).
+SIDE_POINTS = np.array([[0.2, -0.3, 0.0], [0.2, 0.3, 0.0], [0.2, JUNCTION - 0.01, 0.0]])
+
+
+def test_a_max_pooled_learner_gives_a_point_below_the_junction_to_the_part_above():
+    grids = ev.part_grids(STACK, 2, 16, "max")
+    assert grids[:, 0, 8, 8].tolist() == [0, 0] and grids[:, 8, 8, 8].tolist() == [1, 1]
+    # at the third point, part 0: 0.94 * 1 + 0.06 * 0; part 1: 0.94 * 1 + 0.06 * 1
+    labels = ev.ideal_labels(grids, SIDE_POINTS, np.random.default_rng(0))
+    assert labels.tolist() == [0, 1, 1]
+
+
+def test_a_fraction_learner_gives_it_to_the_part_it_is_on():
+    grids = ev.part_grids(STACK, 2, 16, "fraction")
+    assert grids[:, 8, 8, 8].tolist() == [0.75, 0.25] and grids[:, 8, 9, 8].tolist() == [0, 1]
+    # part 0: 0.94 * 0.75 + 0.06 * 0 = 0.70; part 1: 0.94 * 0.25 + 0.06 * 1 = 0.29
+    labels = ev.ideal_labels(grids, SIDE_POINTS, np.random.default_rng(0))
+    assert labels.tolist() == [0, 1, 0]
+
+
+def test_the_ceiling_of_toy_chairs_is_below_one_and_higher_with_fractions():
+    by_max = ev.resolution_ceiling("chair", n_shapes=6, cells="max")
+    by_fraction = ev.resolution_ceiling("chair", n_shapes=6, cells="fraction")
+    assert 0.5 < by_max < by_fraction < 1  # parts meet in every chair
+    assert ev.resolution_ceiling("chair", n_shapes=6, cells="max") == by_max  # seeded ties
