@@ -184,7 +184,7 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["--branches", "0"], "branches"),
     (["--category", "spaceship"], "unknown toy category"),
-    (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre']"),
+    (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre', 'fraction']"),
     (["--era-lr-floor", "1.5"], "--era-lr-floor must be in (0, 1]"),
 ])
 def test_bad_options_exit_with_status_2(capsys, args, message):
