@@ -87,7 +87,10 @@ class TrainConfig:
     # per step and was not better after as many steps.
     branches: int = 12
     hidden: int = 32  # hidden width of D_i and G_i; paper release: 64
-    encoder_width: int = 8  # ef, the encoder's first channel count; paper release: 16
+    # ef, the encoder's first channel count; paper release: 16. 16 since session 7 (8 before):
+    # it lifted every chair seed by 0.02-0.05 and made a run about 15% longer (README,
+    # "Results"); the encoder is a small part of a step, the N branch MLPs the rest.
+    encoder_width: int = 16
     deform: bool = True  # use the deformers D_i (False = the ablation's affine-only T)
     # The ablation's base model B (Section 4.2; ablation.py): affine=False drops A_i
     # (p_i^local = p), template_latent=True conditions G_i on the shape's Z_i, G_i(p, Z_i).
