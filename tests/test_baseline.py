@@ -45,8 +45,6 @@ def test_spatial_baseline_low_when_labels_random():
     assert ev.spatial_baseline(train, test, n_centroids=8, seed=0) < 0.35
 
 
-
-
 # Two boxes stacked at y = 0.045, part 0 below and part 1 above. At 16^3 the cell 8 of y
 # (y in [0, 0.0625]) holds 64^3 sub-cells 32..35 (centres 0.0078 + 0.0156 k): 32-34 are
 # part 0's, 35 part 1's. Max-pooled, both parts fill cell 8; as fractions, 3/4 and 1/4.
