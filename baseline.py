@@ -26,8 +26,7 @@ import torch
 from torch.nn import functional as F
 
 from metrics import CHUNK_CELLS, apply_mapping, assign_labels, mean_iou
-from shapes import max_pool_grid, mean_pool_grid
-from toy_data import CATEGORIES, draw_shape, make_toy_set, occupancy, shape_stream
+from toy_data import CATEGORIES, cell_grid, draw_shape, make_toy_set, shape_stream
 
 # k-means of the spatial baseline: Lloyd iterations stop when no point changes centroid,
 # or after this many (k-means on a few 3D blobs converges in tens of iterations).
@@ -113,24 +112,16 @@ def spatial_baseline(train, test, n_centroids: int = 8, seed: int = 0) -> float:
 # Exact ties between parts (both cells full) are broken by noise this small, i.e. at random:
 # a learner that sees two parts fill the same cells has nothing to prefer one by.
 TIE_NOISE = 1e-6
-TOY_BASE_RESOLUTION = 64  # toy_data's default grid, from which coarser cells are filled
 
 
 def part_grids(prims, n_parts: int, resolution: int, cells: str = "max") -> np.ndarray:
     """(K, R, R, R) float32: each part's own R^3 cells, filled by toy_data's `cells` rule
     ("max": any 64^3 sub-cell inside; "fraction": the share inside; "centre": the centre)."""
     grids = np.zeros((n_parts,) + (resolution,) * 3, dtype=np.float32)
-    factor = TOY_BASE_RESOLUTION // resolution
     for k in range(n_parts):
         part = [p for p in prims if p.label == k]
-        if not part:
-            continue
-        if cells == "centre":
-            grids[k] = occupancy(part, resolution)
-        elif cells == "fraction":
-            grids[k] = mean_pool_grid(occupancy(part, TOY_BASE_RESOLUTION), factor)
-        else:
-            grids[k] = max_pool_grid(occupancy(part, TOY_BASE_RESOLUTION), factor)
+        if part:
+            grids[k] = cell_grid(part, resolution, cells)
     return grids
 
 

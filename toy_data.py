@@ -44,6 +44,7 @@ CATEGORIES: dict[str, list[str]] = {
 DEFAULT_CATEGORY = "chair"  # four parts, one optional: the richest showcase
 SPLITS = ("train", "test")
 BASE_RESOLUTIONS = (32, 64)  # grids the primitives are evaluated on (paper: 64^3)
+DEFAULT_BASE_RESOLUTION = 64
 CELL_RULES = ("max", "centre", "fraction")  # how a coarse cell is filled (make_toy_set's `cells`)
 
 # Thinnest allowed primitive: 1.5 cells at 16^3 (1.5 / 16 ~ 0.094), so every part shows
@@ -270,6 +271,17 @@ def occupancy(prims, R):
     return grid
 
 
+def cell_grid(prims, R, cells, fine=None, base_resolution=DEFAULT_BASE_RESOLUTION):
+    """(R, R, R) cells of the primitives filled by a CELL_RULES rule (see make_toy_set):
+    "max" and "fraction" pool `fine`, their base_resolution^3 occupancy (computed if not
+    given), "centre" tests the cell centres themselves."""
+    if cells == "centre":
+        return occupancy(prims, R)
+    fine = occupancy(prims, base_resolution) if fine is None else fine
+    pool = mean_pool_grid if cells == "fraction" else max_pool_grid
+    return pool(fine, fine.shape[0] // R)
+
+
 def _dilate(grid):
     """3x3x3 binary dilation (cells outside the grid count as empty)."""
     for axis in range(3):
@@ -327,7 +339,7 @@ def shape_stream(category: str, split: str, seed: int) -> tuple[int, int, int]:
 def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shapes: int = 256,
                  seed: int = 0, voxel_resolution: int = 16, sample_resolution: int = 16,
                  n_points: int = 2048, n_surface: int = 1024,
-                 base_resolution: int = 64, cells: str = "max") -> ShapeSet:
+                 base_resolution: int = DEFAULT_BASE_RESOLUTION, cells: str = "max") -> ShapeSet:
     """`n_shapes` toy shapes of one category. Shape i of a split depends only on
     (seed, split, category, i), so the same call is bit-identical and a smaller set is a
     prefix of a larger one; train and test never share a random stream.
@@ -359,15 +371,15 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
         rng = np.random.default_rng([*stream, i])
         prims, structure = draw_shape(category, rng)  # the first draws of shape i's stream
         fine = occupancy(prims, base_resolution)  # (Rb, Rb, Rb)
-        voxels.append(max_pool_grid(fine, base_resolution // voxel_resolution))  # (R, R, R)
-        sampled = max_pool_grid(fine, base_resolution // sample_resolution)  # (Rs, Rs, Rs)
+        # V is binary: "fraction" keeps max-pooled voxels and changes only the values V[p]
+        voxels.append(cell_grid(prims, voxel_resolution, "centre" if cells == "centre" else "max", fine))
+        sampled = cell_grid(prims, sample_resolution, "max", fine)  # (Rs, Rs, Rs)
         queried = sample_query_cells(sampled, n_points, rng)  # (P,)
         if cells == "centre":  # the same shapes and surface points: `rng` moved on as above
-            voxels[-1] = occupancy(prims, voxel_resolution)  # (R, R, R)
-            sampled = occupancy(prims, sample_resolution)  # (Rs, Rs, Rs)
+            sampled = cell_grid(prims, sample_resolution, "centre")  # (Rs, Rs, Rs)
             queried = sample_query_cells(sampled, n_points, np.random.default_rng([*stream, i, 1]))
         if cells == "fraction":  # the same V and query cells as "max"; only V[p] changes
-            sampled = mean_pool_grid(fine, base_resolution // sample_resolution)  # (Rs, Rs, Rs)
+            sampled = cell_grid(prims, sample_resolution, "fraction", fine)  # (Rs, Rs, Rs)
         index = np.stack(np.unravel_index(queried, sampled.shape), axis=1)  # (P, 3)
         points.append(cell_centres(index, sample_resolution))  # (P, 3)
         values.append(sampled.reshape(-1)[queried])  # (P,)
