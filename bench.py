@@ -12,9 +12,12 @@ Measures, in one run, and prints a table (and `--json FILE`):
 - the batched branches (one batched matmul per layer, `branches.py`) against a plain
   per-branch Python loop on the same weights, as a ratio of step times;
 - (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
-  default run, `python trainer.py`, read from its `history.json` (`test_miou` per era).
+  default run, `python trainer.py`, read from its `history.json` (`test_miou` per era);
+- with `--profile`, where the toy step's time goes: `torch.profiler`'s self time per
+  operator, summed into kinds (matmuls and convolutions, which do the counted work, against
+  the activations, forward and backward, copies and the rest, which only move memory).
 
-    python bench.py [--quick] [--json FILE]
+    python bench.py [--quick] [--profile] [--json FILE]
 """
 from __future__ import annotations
 
@@ -30,6 +33,7 @@ from dataclasses import replace
 
 import torch
 from torch.nn import functional as F
+from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from branches import DEFORMER_SLOPE, DAENet
@@ -130,6 +134,56 @@ def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
     return result
 
 
+# The kinds of operator a step's time is summed into (`profile_step`), by aten name. The
+# counted FLOPs are all in MATMUL_OPS; everything else moves memory without counted work.
+MATMUL_OPS = {"aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm", "aten::mkldnn_convolution",
+              "aten::convolution_backward"}
+ACTIVATION_OPS = {"aten::relu_", "aten::clamp_min_", "aten::leaky_relu_", "aten::sigmoid",
+                  "aten::threshold_backward", "aten::leaky_relu_backward", "aten::sigmoid_backward"}
+COPY_OPS = {"aten::copy_", "aten::clone", "aten::_to_copy"}
+PROFILE_STEPS = 10  # profiled steps, after PROFILE_WARMUP untimed ones
+PROFILE_WARMUP = 3
+PROFILE_TOP = 8  # operators listed by name
+
+
+def op_kind(name: str) -> str:
+    if name in MATMUL_OPS:
+        return "matmul"
+    if name in ACTIVATION_OPS:  # forward and backward
+        return "activation"
+    if name in COPY_OPS:
+        return "copy"
+    return "other"
+
+
+def profile_step(cfg: TrainConfig, steps: int = PROFILE_STEPS) -> dict:
+    """Self CPU time per step of the toy step's operators: {"step_ms", "ops": [(name, ms)],
+    "kinds": {kind: ms}}. Self times exclude the operators an operator calls, so they add up
+    to the step (the profiler's own overhead included: the step runs slower under it)."""
+    torch.manual_seed(0)
+    model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
+    step = step_fn(cfg, model, batch_for(cfg, torch.Generator().manual_seed(0)))
+    for _ in range(PROFILE_WARMUP):
+        step()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            step()
+    ops = sorted(((e.key, e.self_cpu_time_total / 1000 / steps) for e in prof.key_averages()
+                  if e.self_cpu_time_total > 0), key=lambda kv: -kv[1])
+    kinds: dict[str, float] = {}
+    for name, ms in ops:
+        kinds[op_kind(name)] = kinds.get(op_kind(name), 0.0) + ms
+    return {"step_ms": sum(ms for _, ms in ops), "ops": ops, "kinds": kinds}
+
+
+def print_profile(name: str, p: dict) -> None:
+    total = p["step_ms"]
+    print(f"profile of {name} ({total:.1f} ms/step under the profiler): " + ", ".join(
+        f"{kind} {100 * ms / total:.0f}%" for kind, ms in sorted(p["kinds"].items(), key=lambda kv: -kv[1])))
+    for op, ms in p["ops"][:PROFILE_TOP]:
+        print(f"  {op:32s} {ms:7.2f} ms  {100 * ms / total:4.1f}%  ({op_kind(op)})")
+
+
 # How often the default run's /proc/<pid>/status is read for its memory high-water mark.
 RSS_POLL_SECONDS = 0.5
 
@@ -180,6 +234,8 @@ def other_precision(name: str, cfg: TrainConfig) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Speed and memory of the training step.")
     ap.add_argument("--quick", action="store_true", help="a few repeats; skip the slow entries")
+    ap.add_argument("--profile", action="store_true",
+                    help="also print where the toy step's time goes, operator by operator")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
     torch.set_flush_denormal(True)  # as trainer.py does
@@ -214,6 +270,10 @@ def main(argv=None) -> int:
     results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
+    if args.profile:  # both precisions of the toy step
+        for name, cfg in runs[:2]:
+            results[f"{name}_profile"] = p = profile_step(cfg)
+            print_profile(name, p)
     results.update({"peak_rss_mb": None, "time_to_miou_090_s": None})
     if not args.quick:
         with tempfile.TemporaryDirectory() as tmp:

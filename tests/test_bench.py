@@ -7,7 +7,7 @@ from config import PAPER_SETTINGS, TrainConfig
 
 def test_quick_bench_writes_every_entry(tmp_path):
     out = tmp_path / "bench.json"
-    assert bench.main(["--quick", "--json", str(out)]) == 0
+    assert bench.main(["--quick", "--profile", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["matmul_peak_gflops"] > 0 and r["matmul_peak_gflops_bf16"] > 0
     toy, paper = TrainConfig(), TrainConfig(**PAPER_SETTINGS)
@@ -18,6 +18,22 @@ def test_quick_bench_writes_every_entry(tmp_path):
         assert r[name]["gflop_per_step"] > 0
     assert r["batched_vs_loop"] > 0
     assert r["time_to_miou_090_s"] is None and r["peak_rss_mb"] is None  # slow entries skipped
+    for name in ("toy", bench.other_precision("toy", toy)):  # --profile: both toy precisions
+        assert r[f"{name}_profile"]["kinds"]["matmul"] > 0
+
+
+def test_profile_kinds_add_up_to_the_step():
+    """Every operator's self time lands in exactly one kind, and the kinds add up to the step;
+    a model with branches has batched matmuls, and its ReLUs have a backward."""
+    cfg = TrainConfig(branches=2, hidden=8, encoder_width=2, batch_size=2, points_per_shape=16,
+                      bf16=False)
+    p = bench.profile_step(cfg, steps=2)
+    assert abs(sum(p["kinds"].values()) - p["step_ms"]) < 1e-6 * max(1.0, p["step_ms"])
+    names = {name for name, _ in p["ops"]}
+    assert {"aten::baddbmm", "aten::threshold_backward"} <= names
+    assert bench.op_kind("aten::bmm") == "matmul" and bench.op_kind("aten::copy_") == "copy"
+    assert bench.op_kind("aten::threshold_backward") == "activation"
+    assert bench.op_kind("aten::add") == "other"
 
 
 def test_flop_count_of_a_known_step_matches_hand_count():
