@@ -8,7 +8,8 @@ Measures, in one run, and prints a table (and `--json FILE`):
   8,192 points, 64^3 input, width 64): training steps per second (forward, backward,
   Adam), point-branch evaluations per second, and the step's floating-point work counted by
   `torch.utils.flop_counter` (every matmul and convolution, forward and backward) divided by
-  its time, as a fraction of the peak;
+  its time, as a fraction of the peak, and the step's minor page faults (fresh memory that
+  the step touches; `trainer.keep_freed_memory` keeps them near 0);
 - the batched branches (one batched matmul per layer, `branches.py`) against a plain
   per-branch Python loop on the same weights, as a ratio of step times;
 - (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
@@ -39,7 +40,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from branches import DEFORMER_SLOPE, DAENet
 from config import PAPER_SETTINGS, TrainConfig
 from losses import total_loss
-from trainer import step_precision
+from trainer import fast_cpu_settings, step_precision
 
 PEAK_MATRIX = 2048  # side of the square matmul that measures the peak (large enough to saturate)
 TARGET_MIOU = 0.90  # the quality clock: seconds until the default run's test mIoU reaches this
@@ -110,6 +111,17 @@ def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
     return step
 
 
+def minor_page_faults_per_step(step, steps: int = 3) -> float:
+    """Minor page faults (first touches of fresh pages, `getrusage`) per call of `step`, after
+    one untimed call; 0 where the OS does not count them. trainer.keep_freed_memory is what
+    keeps them near 0 for the toy step."""
+    step()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(steps):
+        step()
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / steps
+
+
 def step_flops(step) -> int:
     with FlopCounterMode(display=False) as counter:
         step()
@@ -124,7 +136,10 @@ def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
     step = step_fn(cfg, model, batch)
     flops = step_flops(step)  # counting runs one step: it is the first warm-up step too
     seconds = best_seconds(step, repeats, warmup=warmup)
+    # Not for a step of seconds (the paper's): its activations are above 32 MB anyway.
+    faults = minor_page_faults_per_step(step) if repeats > 1 else None
     result = {"steps_per_s": 1 / seconds, "step_ms": 1000 * seconds, "gflop_per_step": flops / 1e9,
+              "minor_page_faults_per_step": faults,
               "gflops": flops / seconds / 1e9, "peak_fraction": flops / seconds / 1e9 / peak,
               "point_branch_evals_per_s": cfg.batch_size * cfg.points_per_shape * cfg.branches / seconds}
     if with_loop:
@@ -238,7 +253,7 @@ def main(argv=None) -> int:
                     help="also print where the toy step's time goes, operator by operator")
     ap.add_argument("--json", default=None, help="also write the results to this file")
     args = ap.parse_args(argv)
-    torch.set_flush_denormal(True)  # as trainer.py does
+    fast_cpu_settings()  # as trainer.py does
     repeats = 3 if args.quick else 10
     peak = matmul_peak_gflops()
     peak_bf16 = matmul_peak_gflops(dtype=torch.bfloat16)  # AMX / AVX512-BF16 where the CPU has it
@@ -259,6 +274,7 @@ def main(argv=None) -> int:
         r = measure_config(cfg, peak_bf16 if cfg.bf16 else peak, 1 if slow else repeats,
                            with_loop=name == "toy", warmup=0 if slow else 2)
         r["fp32_peak_fraction"] = r["gflops"] / peak
+        faults = r["minor_page_faults_per_step"]
         results[name] = r
         print(f"{name:10s} N={cfg.branches} B={cfg.batch_size} P={cfg.points_per_shape} "
               f"R={cfg.voxel_resolution} H={cfg.hidden} {'bf16' if cfg.bf16 else 'fp32'}: "
@@ -266,7 +282,8 @@ def main(argv=None) -> int:
               f"{r['steps_per_s']:.2f} steps/s, {r['gflop_per_step']:.2f} GFLOP/step, "
               f"{r['gflops']:.1f} GFLOP/s = {100 * r['peak_fraction']:.1f}% of "
               f"{'the bf16' if cfg.bf16 else 'the'} peak, "
-              f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s", flush=True)
+              f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s"
+              + ("" if faults is None else f", {faults:.0f} page faults/step"), flush=True)
     results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")

@@ -25,6 +25,8 @@ resumed run ends with the same weights, bit for bit on the CPU, as an uninterrup
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import math
 import os
 import shlex
@@ -138,6 +140,38 @@ def step_precision(cfg: TrainConfig):
     if not cfg.bf16:
         return contextlib.nullcontext()
     return torch.autocast(cfg.device.split(":")[0], dtype=torch.bfloat16)
+
+
+# glibc's malloc gives every block above its mmap threshold (128 KB at first, raised as such
+# blocks are freed, to at most 32 MB) back to the kernel when it is freed, and trims the top of
+# its heap above 128 KB. A training step allocates and frees its (N, B * P, H) activations,
+# 1 to 13 MB each, so each step got them as fresh pages, and touching a fresh 4 KB page
+# faults: about 12,000 minor page faults per bfloat16 toy step (`python bench.py` counts
+# them). With the threshold fixed at its maximum and the trim far above a step's needs, freed
+# blocks stay in the process and the next step reuses them. The peak memory is unchanged
+# (the same blocks, kept instead of returned); blocks above 32 MB (the paper-sized step's)
+# still come from the kernel.
+MALLOC_MMAP_THRESHOLD = 32 * 2**20  # bytes; glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
+MALLOC_TRIM_THRESHOLD = 2**30  # bytes of free heap top kept before any is returned
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc's malloc keep freed blocks for reuse (see MALLOC_MMAP_THRESHOLD); True if
+    it did, False where the C library is not glibc (mallopt missing) or refused."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)) and \
+        bool(mallopt(M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
+
+
+def fast_cpu_settings() -> None:
+    """Process-wide settings that make a CPU step faster without changing what it computes."""
+    torch.set_flush_denormal(True)  # saturated sigmoids make denormal floats, slow on x86 CPUs
+    keep_freed_memory()
 
 
 class Interrupted(KeyboardInterrupt):
@@ -413,7 +447,7 @@ def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     cfg, args = parse_args(argv)
-    torch.set_flush_denormal(True)  # saturated sigmoids make denormal floats, slow on x86 CPUs
+    fast_cpu_settings()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     try:

@@ -1,6 +1,8 @@
 """bench.py --quick keeps working and writes the JSON other tools read (no timing asserted)."""
 import json
 
+import pytest
+
 import bench
 from config import PAPER_SETTINGS, TrainConfig
 
@@ -59,3 +61,39 @@ def test_high_water_mark_of_a_live_and_a_gone_process():
         return
     assert 190 < peak < 600, peak
     assert bench.high_water_mb(child.pid) is None
+
+
+FAULTS_OF_A_TOY_STEP = """
+import sys, torch
+import bench, trainer
+from branches import DAENet
+from config import TrainConfig
+torch.set_num_threads(1)
+kept = trainer.keep_freed_memory() if sys.argv[1] == "keep" else False
+cfg = TrainConfig()
+model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
+step = bench.step_fn(cfg, model, bench.batch_for(cfg, torch.Generator().manual_seed(0)))
+print(kept, bench.minor_page_faults_per_step(step))
+"""
+
+
+def test_keeping_freed_memory_stops_the_toy_steps_page_faults():
+    """Each process starts with glibc's own malloc settings; the toy step's activations
+    (1-13 MB) then fault in as fresh pages every step, unless trainer.keep_freed_memory ran."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    def faults(mode):
+        out = subprocess.run([sys.executable, "-c", FAULTS_OF_A_TOY_STEP, mode], check=True,
+                             capture_output=True, text=True, cwd=Path(bench.__file__).parent)
+        kept, n = out.stdout.split()
+        return kept == "True", float(n)
+
+    kept, with_keep = faults("keep")
+    if not kept:
+        pytest.skip("no glibc mallopt here: nothing to keep")
+    _, without = faults("default")
+    if without < 1000:
+        pytest.skip(f"this malloc did not fault much without the setting ({without:.0f}/step)")
+    assert with_keep < without / 5, (with_keep, without)
