@@ -111,15 +111,43 @@ def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
     return step
 
 
-def minor_page_faults_per_step(step, steps: int = 3) -> float:
+def minor_page_faults_per_step(step, steps: int = 3, warmup: int = 3) -> float:
     """Minor page faults (first touches of fresh pages, `getrusage`) per call of `step`, after
-    one untimed call; 0 where the OS does not count them. trainer.keep_freed_memory is what
-    keeps them near 0 for the toy step."""
-    step()
+    `warmup` uncounted calls (the heap grows to its size in the first few); 0 where the OS
+    does not count them. trainer.keep_freed_memory is what keeps them near 0 for the toy step."""
+    for _ in range(warmup):
+        step()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(steps):
         step()
     return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / steps
+
+
+# A fresh process that times nothing: it builds the default toy step and prints its minor
+# page faults per step, with glibc's malloc as a process starts (argument "default") or after
+# trainer.keep_freed_memory ("keep"; it prints None where there is no glibc mallopt).
+PAGE_FAULTS_CHILD = """
+import sys, torch
+import bench, trainer
+from branches import DAENet
+from config import TrainConfig
+torch.set_num_threads(1)
+if sys.argv[1] == "keep" and not trainer.keep_freed_memory():
+    print("None"); sys.exit()
+cfg = TrainConfig()
+model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
+print(bench.minor_page_faults_per_step(bench.step_fn(cfg, model, bench.batch_for(cfg, torch.Generator().manual_seed(0)))))
+"""
+
+
+def toy_step_page_faults(keep: bool) -> float | None:
+    """Minor page faults per default toy step in a fresh child process, with glibc's default
+    malloc settings (keep=False) or trainer.keep_freed_memory's (keep=True; None where the C
+    library has no mallopt). A child, because the settings cannot be undone in this one."""
+    out = subprocess.run([sys.executable, "-c", PAGE_FAULTS_CHILD, "keep" if keep else "default"],
+                         check=True, capture_output=True, text=True,
+                         cwd=os.path.dirname(os.path.abspath(__file__))).stdout.split()[-1]
+    return None if out == "None" else float(out)
 
 
 def step_flops(step) -> int:
@@ -285,6 +313,11 @@ def main(argv=None) -> int:
               f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s"
               + ("" if faults is None else f", {faults:.0f} page faults/step"), flush=True)
     results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
+    default, kept = toy_step_page_faults(keep=False), toy_step_page_faults(keep=True)
+    results["toy_page_faults"] = {"glibc_default": default, "keep_freed_memory": kept}
+    print(f"toy step in a fresh process: {default:.0f} minor page faults/step with glibc's "
+          f"default malloc settings, " + ("no mallopt here" if kept is None else
+                                          f"{kept:.0f} with trainer.keep_freed_memory"))
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
     if args.profile:  # both precisions of the toy step

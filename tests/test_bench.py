@@ -19,6 +19,7 @@ def test_quick_bench_writes_every_entry(tmp_path):
         assert r[name]["steps_per_s"] > 0 and 0 < r[name]["peak_fraction"] < 1
         assert r[name]["gflop_per_step"] > 0
     assert r["batched_vs_loop"] > 0
+    assert r["toy_page_faults"]["glibc_default"] >= 0
     assert r["time_to_miou_090_s"] is None and r["peak_rss_mb"] is None  # slow entries skipped
     for name in ("toy", bench.other_precision("toy", toy)):  # --profile: both toy precisions
         assert r[f"{name}_profile"]["kinds"]["matmul"] > 0
@@ -63,37 +64,13 @@ def test_high_water_mark_of_a_live_and_a_gone_process():
     assert bench.high_water_mb(child.pid) is None
 
 
-FAULTS_OF_A_TOY_STEP = """
-import sys, torch
-import bench, trainer
-from branches import DAENet
-from config import TrainConfig
-torch.set_num_threads(1)
-kept = trainer.keep_freed_memory() if sys.argv[1] == "keep" else False
-cfg = TrainConfig()
-model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
-step = bench.step_fn(cfg, model, bench.batch_for(cfg, torch.Generator().manual_seed(0)))
-print(kept, bench.minor_page_faults_per_step(step))
-"""
-
-
 def test_keeping_freed_memory_stops_the_toy_steps_page_faults():
-    """Each process starts with glibc's own malloc settings; the toy step's activations
+    """Each child process starts with glibc's own malloc settings; the toy step's activations
     (1-13 MB) then fault in as fresh pages every step, unless trainer.keep_freed_memory ran."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    def faults(mode):
-        out = subprocess.run([sys.executable, "-c", FAULTS_OF_A_TOY_STEP, mode], check=True,
-                             capture_output=True, text=True, cwd=Path(bench.__file__).parent)
-        kept, n = out.stdout.split()
-        return kept == "True", float(n)
-
-    kept, with_keep = faults("keep")
-    if not kept:
+    with_keep = bench.toy_step_page_faults(keep=True)
+    if with_keep is None:
         pytest.skip("no glibc mallopt here: nothing to keep")
-    _, without = faults("default")
+    without = bench.toy_step_page_faults(keep=False)
     if without < 1000:
         pytest.skip(f"this malloc did not fault much without the setting ({without:.0f}/step)")
     assert with_keep < without / 5, (with_keep, without)
