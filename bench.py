@@ -111,6 +111,14 @@ def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
     return step
 
 
+def build_step(cfg: TrainConfig):
+    """The model (seeded weights), a random batch and the training step of configuration cfg."""
+    torch.manual_seed(0)
+    model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
+    batch = batch_for(cfg, torch.Generator().manual_seed(0))
+    return model, batch, step_fn(cfg, model, batch)
+
+
 def minor_page_faults_per_step(step, steps: int = 3, warmup: int = 3) -> float:
     """Minor page faults (first touches of fresh pages, `getrusage`) per call of `step`, after
     `warmup` uncounted calls (the heap grows to its size in the first few); 0 where the OS
@@ -129,14 +137,11 @@ def minor_page_faults_per_step(step, steps: int = 3, warmup: int = 3) -> float:
 PAGE_FAULTS_CHILD = """
 import sys, torch
 import bench, trainer
-from branches import DAENet
 from config import TrainConfig
 torch.set_num_threads(1)
 if sys.argv[1] == "keep" and not trainer.keep_freed_memory():
     print("None"); sys.exit()
-cfg = TrainConfig()
-model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
-print(bench.minor_page_faults_per_step(bench.step_fn(cfg, model, bench.batch_for(cfg, torch.Generator().manual_seed(0)))))
+print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2]))
 """
 
 
@@ -158,10 +163,7 @@ def step_flops(step) -> int:
 
 def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
                    warmup: int = 2) -> dict:
-    torch.manual_seed(0)
-    model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
-    batch = batch_for(cfg, torch.Generator().manual_seed(0))
-    step = step_fn(cfg, model, batch)
+    model, batch, step = build_step(cfg)
     flops = step_flops(step)  # counting runs one step: it is the first warm-up step too
     seconds = best_seconds(step, repeats, warmup=warmup)
     # Not for a step of seconds (the paper's): its activations are above 32 MB anyway.
@@ -203,9 +205,7 @@ def profile_step(cfg: TrainConfig, steps: int = PROFILE_STEPS) -> dict:
     """Self CPU time per step of the toy step's operators: {"step_ms", "ops": [(name, ms)],
     "kinds": {kind: ms}}. Self times exclude the operators an operator calls, so they add up
     to the step (the profiler's own overhead included: the step runs slower under it)."""
-    torch.manual_seed(0)
-    model = DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform)
-    step = step_fn(cfg, model, batch_for(cfg, torch.Generator().manual_seed(0)))
+    step = build_step(cfg)[2]
     for _ in range(PROFILE_WARMUP):
         step()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
