@@ -148,9 +148,9 @@ def step_precision(cfg: TrainConfig):
 # 1 to 13 MB each, so each step got them as fresh pages, and touching a fresh 4 KB page
 # faults: about 12,000 minor page faults per bfloat16 toy step (`python bench.py` counts
 # them). With the threshold fixed at its maximum and the trim far above a step's needs, freed
-# blocks stay in the process and the next step reuses them. The peak memory is unchanged
-# (the same blocks, kept instead of returned); blocks above 32 MB (the paper-sized step's)
-# still come from the kernel.
+# blocks stay in the process and the next step reuses them (README, "Speed and memory": a
+# step 11% faster here). The peak memory grows little (the quick start's 1,084 MB against
+# 1,008 before); blocks above 32 MB (the paper-sized step's) still come from the kernel.
 MALLOC_MMAP_THRESHOLD = 32 * 2**20  # bytes; glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
 MALLOC_TRIM_THRESHOLD = 2**30  # bytes of free heap top kept before any is returned
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
