@@ -9,7 +9,7 @@ Measures, in one run, and prints a table (and `--json FILE`):
   Adam), point-branch evaluations per second, and the step's floating-point work counted by
   `torch.utils.flop_counter` (every matmul and convolution, forward and backward) divided by
   its time, as a fraction of the peak, and the step's minor page faults (fresh memory that
-  the step touches; `trainer.keep_freed_memory` keeps them near 0);
+  the step touches; `config.keep_freed_memory` keeps them near 0);
 - the batched branches (one batched matmul per layer, `branches.py`) against a plain
   per-branch Python loop on the same weights, as a ratio of step times;
 - (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
@@ -38,9 +38,9 @@ from torch.profiler import ProfilerActivity, profile
 from torch.utils.flop_counter import FlopCounterMode
 
 from branches import DEFORMER_SLOPE, DAENet
-from config import PAPER_SETTINGS, TrainConfig
+from config import PAPER_SETTINGS, TrainConfig, fast_cpu_settings
 from losses import total_loss
-from trainer import fast_cpu_settings, step_precision
+from trainer import step_precision
 
 PEAK_MATRIX = 2048  # side of the square matmul that measures the peak (large enough to saturate)
 TARGET_MIOU = 0.90  # the quality clock: seconds until the default run's test mIoU reaches this
@@ -122,7 +122,7 @@ def build_step(cfg: TrainConfig):
 def minor_page_faults_per_step(step, steps: int = 3, warmup: int = 3) -> float:
     """Minor page faults (first touches of fresh pages, `getrusage`) per call of `step`, after
     `warmup` uncounted calls (the heap grows to its size in the first few); 0 where the OS
-    does not count them. trainer.keep_freed_memory is what keeps them near 0 for the toy step."""
+    does not count them. config.keep_freed_memory is what keeps them near 0 for the toy step."""
     for _ in range(warmup):
         step()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -133,13 +133,13 @@ def minor_page_faults_per_step(step, steps: int = 3, warmup: int = 3) -> float:
 
 # A fresh process that times nothing: it builds the default toy step and prints its minor
 # page faults per step, with glibc's malloc as a process starts (argument "default") or after
-# trainer.keep_freed_memory ("keep"; it prints None where there is no glibc mallopt).
+# config.keep_freed_memory ("keep"; it prints None where there is no glibc mallopt).
 PAGE_FAULTS_CHILD = """
 import sys, torch
-import bench, trainer
-from config import TrainConfig
+import bench
+from config import TrainConfig, keep_freed_memory
 torch.set_num_threads(1)
-if sys.argv[1] == "keep" and not trainer.keep_freed_memory():
+if sys.argv[1] == "keep" and not keep_freed_memory():
     print("None"); sys.exit()
 print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2]))
 """
@@ -147,7 +147,7 @@ print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2]))
 
 def toy_step_page_faults(keep: bool) -> float | None:
     """Minor page faults per default toy step in a fresh child process, with glibc's default
-    malloc settings (keep=False) or trainer.keep_freed_memory's (keep=True; None where the C
+    malloc settings (keep=False) or config.keep_freed_memory's (keep=True; None where the C
     library has no mallopt). A child, because the settings cannot be undone in this one."""
     out = subprocess.run([sys.executable, "-c", PAGE_FAULTS_CHILD, "keep" if keep else "default"],
                          check=True, capture_output=True, text=True,
@@ -317,7 +317,7 @@ def main(argv=None) -> int:
     results["toy_page_faults"] = {"glibc_default": default, "keep_freed_memory": kept}
     print(f"toy step in a fresh process: {default:.0f} minor page faults/step with glibc's "
           f"default malloc settings, " + ("no mallopt here" if kept is None else
-                                          f"{kept:.0f} with trainer.keep_freed_memory"))
+                                          f"{kept:.0f} with config.keep_freed_memory"))
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
     if args.profile:  # both precisions of the toy step

@@ -14,6 +14,8 @@ is the paper's value, or the release's where the paper gives none. `PAPER_SETTIN
 (`cpu_has_native_bf16`). `TrainConfig.validate` refuses, before any step, settings that
 cannot train; `BEFORE_FIELD_EXISTED` says what a run saved before a field existed did.
 `parse_args` makes every field a command-line option of `python trainer.py`.
+`fast_cpu_settings` (flushed denormal floats and `keep_freed_memory`, a glibc malloc setting)
+is what `trainer.py` and `bench.py` set for the process before a step: faster, the same numbers.
 
 Fed by: `toy_data.py` (the categories) and `losses.py` (ALPHA, BETA, SUM_WEIGHT).
 Consumed by: `trainer.py` (one option per field, the run), `checkpoints.py` (a saved
@@ -23,6 +25,8 @@ TrainConfigs), `bench.py` and `toy_data.py`.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import math
 import os
 import sys
@@ -50,6 +54,38 @@ def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
     except OSError:
         pass
     return False
+
+
+# glibc's malloc gives every block above its mmap threshold (128 KB at first, raised as such
+# blocks are freed, to at most 32 MB) back to the kernel when it is freed, and trims the top of
+# its heap above 128 KB. A training step allocates and frees its (N, B * P, H) activations,
+# 1 to 13 MB each, so each step got them as fresh pages, and touching a fresh 4 KB page
+# faults: about 12,000 minor page faults per bfloat16 toy step (`python bench.py` counts
+# them). With the threshold fixed at its maximum and the trim far above a step's needs, freed
+# blocks stay in the process and the next step reuses them (README, "Speed and memory": a
+# step 11% faster here). The peak memory grows little (the quick start's 1,084 MB against
+# 1,008 before); blocks above 32 MB (the paper-sized step's) still come from the kernel.
+MALLOC_MMAP_THRESHOLD = 32 * 2**20  # bytes; glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
+MALLOC_TRIM_THRESHOLD = 2**30  # bytes of free heap top kept before any is returned
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc's malloc keep freed blocks for reuse (see MALLOC_MMAP_THRESHOLD); True if
+    it did, False where the C library is not glibc (mallopt missing) or refused."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)) and \
+        bool(mallopt(M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
+
+
+def fast_cpu_settings() -> None:
+    """Process-wide settings that make a CPU step faster without changing what it computes."""
+    torch.set_flush_denormal(True)  # saturated sigmoids make denormal floats, slow on x86 CPUs
+    keep_freed_memory()
 
 
 def option(name: str) -> str:

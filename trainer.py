@@ -25,8 +25,6 @@ resumed run ends with the same weights, bit for bit on the CPU, as an uninterrup
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import ctypes.util
 import math
 import os
 import shlex
@@ -41,7 +39,7 @@ import torch
 from branches import DAENet
 from checkpoints import (load_resumable, prepare_run_dir, remove_stale_temporaries, save_atomically,
                          write_json)
-from config import TrainConfig, parse_args
+from config import TrainConfig, fast_cpu_settings, parse_args
 from losses import era_warmup_weight, total_loss
 from shapes import ShapeSet, check_shape_set
 from toy_data import make_toy_set
@@ -140,38 +138,6 @@ def step_precision(cfg: TrainConfig):
     if not cfg.bf16:
         return contextlib.nullcontext()
     return torch.autocast(cfg.device.split(":")[0], dtype=torch.bfloat16)
-
-
-# glibc's malloc gives every block above its mmap threshold (128 KB at first, raised as such
-# blocks are freed, to at most 32 MB) back to the kernel when it is freed, and trims the top of
-# its heap above 128 KB. A training step allocates and frees its (N, B * P, H) activations,
-# 1 to 13 MB each, so each step got them as fresh pages, and touching a fresh 4 KB page
-# faults: about 12,000 minor page faults per bfloat16 toy step (`python bench.py` counts
-# them). With the threshold fixed at its maximum and the trim far above a step's needs, freed
-# blocks stay in the process and the next step reuses them (README, "Speed and memory": a
-# step 11% faster here). The peak memory grows little (the quick start's 1,084 MB against
-# 1,008 before); blocks above 32 MB (the paper-sized step's) still come from the kernel.
-MALLOC_MMAP_THRESHOLD = 32 * 2**20  # bytes; glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
-MALLOC_TRIM_THRESHOLD = 2**30  # bytes of free heap top kept before any is returned
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
-
-
-def keep_freed_memory() -> bool:
-    """Make glibc's malloc keep freed blocks for reuse (see MALLOC_MMAP_THRESHOLD); True if
-    it did, False where the C library is not glibc (mallopt missing) or refused."""
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    return bool(mallopt(M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)) and \
-        bool(mallopt(M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
-
-
-def fast_cpu_settings() -> None:
-    """Process-wide settings that make a CPU step faster without changing what it computes."""
-    torch.set_flush_denormal(True)  # saturated sigmoids make denormal floats, slow on x86 CPUs
-    keep_freed_memory()
 
 
 class Interrupted(KeyboardInterrupt):

@@ -66,7 +66,7 @@ def test_high_water_mark_of_a_live_and_a_gone_process():
 
 def test_keeping_freed_memory_stops_the_toy_steps_page_faults():
     """Each child process starts with glibc's own malloc settings; the toy step's activations
-    (1-13 MB) then fault in as fresh pages every step, unless trainer.keep_freed_memory ran."""
+    (1-13 MB) then fault in as fresh pages every step, unless config.keep_freed_memory ran."""
     with_keep = bench.toy_step_page_faults(keep=True)
     if with_keep is None:
         pytest.skip("no glibc mallopt here: nothing to keep")
