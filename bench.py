@@ -166,8 +166,9 @@ def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
     model, batch, step = build_step(cfg)
     flops = step_flops(step)  # counting runs one step: it is the first warm-up step too
     seconds = best_seconds(step, repeats, warmup=warmup)
-    # Not for a step of seconds (the paper's): its activations are above 32 MB anyway.
-    faults = minor_page_faults_per_step(step) if repeats > 1 else None
+    # Not for a step of seconds (the paper's): its activations are above 32 MB anyway. No
+    # warm-up: best_seconds has just run the step `warmup + repeats` times.
+    faults = minor_page_faults_per_step(step, warmup=0) if repeats > 1 else None
     result = {"steps_per_s": 1 / seconds, "step_ms": 1000 * seconds, "gflop_per_step": flops / 1e9,
               "minor_page_faults_per_step": faults,
               "gflops": flops / seconds / 1e9, "peak_fraction": flops / seconds / 1e9 / peak,
