@@ -10,6 +10,9 @@ Measures, in one run, and prints a table (and `--json FILE`):
   `torch.utils.flop_counter` (every matmul and convolution, forward and backward) divided by
   its time, as a fraction of the peak, and the step's minor page faults (fresh memory that
   the step touches; `config.keep_freed_memory` keeps them near 0);
+- the paper's step again in a fresh process started with glibc's transparent huge pages
+  (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`, HUGE_PAGES_TUNABLE): its activations come from
+  the kernel every step, and 2 MB pages fault 512 times less often than 4 KB ones;
 - the batched branches (one batched matmul per layer, `branches.py`) against a plain
   per-branch Python loop on the same weights, as a ratio of step times;
 - (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
@@ -155,6 +158,43 @@ def toy_step_page_faults(keep: bool) -> float | None:
     return None if out == "None" else float(out)
 
 
+# glibc (2.35 and newer) tunable that madvises malloc's blocks as transparent huge pages,
+# for kernels whose THP mode is "madvise" (this machine's:
+# /sys/kernel/mm/transparent_hugepage/enabled): a page fault then maps 2 MB, not 4 KB. It is
+# read when a process starts, so it is given to a child. It is for the paper-sized step,
+# whose 537 MB activations are above any mmap threshold (config.MALLOC_MMAP_THRESHOLD): they
+# come back from the kernel every step, 1.6 million faults of 4 KB. An older glibc ignores
+# it, and the child's fault count says so.
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+
+# A fresh process that times one paper-sized step (after one untimed one, in which the
+# heap grows) with the settings trainer.py uses, and prints its time and page faults as JSON.
+PAPER_STEP_CHILD = """
+import json, resource, sys, time, torch
+import bench
+from config import PAPER_SETTINGS, TrainConfig, fast_cpu_settings
+fast_cpu_settings()
+torch.set_num_threads(int(sys.argv[1]))
+cfg = TrainConfig(**{k: v for k, v in PAPER_SETTINGS.items() if k != "minutes"})
+step = bench.build_step(cfg)[2]
+step()
+faults, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
+step()
+print(json.dumps({"step_ms": 1000 * (time.perf_counter() - t0),
+                  "minor_page_faults_per_step": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults}))
+"""
+
+
+def paper_step_with_huge_pages() -> dict:
+    """{"step_ms", "minor_page_faults_per_step"} of the paper's float32 step in a child started
+    with GLIBC_TUNABLES=HUGE_PAGES_TUNABLE, on as many threads as this process uses."""
+    env = {**os.environ, "GLIBC_TUNABLES": HUGE_PAGES_TUNABLE}
+    out = subprocess.run([sys.executable, "-c", PAPER_STEP_CHILD, str(torch.get_num_threads())],
+                         check=True, capture_output=True, text=True, env=env,
+                         cwd=os.path.dirname(os.path.abspath(__file__))).stdout.splitlines()[-1]
+    return json.loads(out)
+
+
 def step_flops(step) -> int:
     with FlopCounterMode(display=False) as counter:
         step()
@@ -165,10 +205,12 @@ def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
                    warmup: int = 2) -> dict:
     model, batch, step = build_step(cfg)
     flops = step_flops(step)  # counting runs one step: it is the first warm-up step too
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     seconds = best_seconds(step, repeats, warmup=warmup)
-    # Not for a step of seconds (the paper's): its activations are above 32 MB anyway. No
-    # warm-up: best_seconds has just run the step `warmup + repeats` times.
-    faults = minor_page_faults_per_step(step, warmup=0) if repeats > 1 else None
+    if repeats > 1:  # no warm-up: best_seconds has just run the step `warmup + repeats` times
+        faults = minor_page_faults_per_step(step, warmup=0)
+    else:  # a step of seconds (the paper's): the faults of the steps just timed, not 3 more
+        faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / (warmup + repeats)
     result = {"steps_per_s": 1 / seconds, "step_ms": 1000 * seconds, "gflop_per_step": flops / 1e9,
               "minor_page_faults_per_step": faults,
               "gflops": flops / seconds / 1e9, "peak_fraction": flops / seconds / 1e9 / peak,
@@ -319,6 +361,12 @@ def main(argv=None) -> int:
     print(f"toy step in a fresh process: {default:.0f} minor page faults/step with glibc's "
           f"default malloc settings, " + ("no mallopt here" if kept is None else
                                           f"{kept:.0f} with config.keep_freed_memory"))
+    huge = paper_step_with_huge_pages()
+    huge["peak_fraction"] = results["paper"]["gflop_per_step"] / (huge["step_ms"] / 1000) / peak
+    results["paper_huge_pages"] = huge
+    print(f"paper step in a fresh process with GLIBC_TUNABLES={HUGE_PAGES_TUNABLE}: "
+          f"{huge['step_ms']:.1f} ms/step = {100 * huge['peak_fraction']:.1f}% of the peak, "
+          f"{huge['minor_page_faults_per_step']:.0f} page faults/step")
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
     if args.profile:  # both precisions of the toy step

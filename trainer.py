@@ -87,10 +87,21 @@ def sample_batch(voxels, points, values, batch_size, n_points, gen):
 
 
 # ----------------------------------------------------------------------------- era-end measures
+# Query points per forward pass of `measure`. Its activations are (N, points, H) floats: at the
+# toy's N = 12 and H = 32, 16,384 points make 25 MB, under glibc's largest mmap threshold
+# (config.MALLOC_MMAP_THRESHOLD, 32 MB), so the blocks freed by one batch serve the next
+# instead of coming back from the kernel as fresh pages. Batches of 32 shapes x 2,048 points
+# (100 MB) took 6.6 s for the era-end IoU of 1,024 shapes; 8 shapes, 3.0 s (README, "Speed
+# and memory"). The IoU is the same to float rounding (tests/test_trainer.py).
+MEASURE_POINTS = 16384
+
+
 @torch.no_grad()
-def measure(model: DAENet, voxels, points, values, n_points: int, batch_size: int = 32):
+def measure(model: DAENet, voxels, points, values, n_points: int, batch_size: int | None = None):
     """Over all given shapes: the mean per-shape reconstruction IoU of O_max > 0.5 against V[p]
-    (the era's score, Section 3.3) and E_V P_i^V, the fraction of shapes that have part i."""
+    (the era's score, Section 3.3) and E_V P_i^V, the fraction of shapes that have part i.
+    `batch_size` shapes per forward pass; default: as many as fit MEASURE_POINTS points."""
+    batch_size = batch_size or max(1, MEASURE_POINTS // n_points)
     model.eval()
     ious, existence = [], []
     for s in range(0, len(voxels), batch_size):

@@ -1,10 +1,25 @@
 """bench.py --quick keeps working and writes the JSON other tools read (no timing asserted)."""
 import json
+import platform
 
 import pytest
 
 import bench
 from config import PAPER_SETTINGS, TrainConfig
+
+
+def huge_pages_can_be_asked_for() -> bool:
+    """glibc knows bench.HUGE_PAGES_TUNABLE (2.35 and newer) and the kernel hands out
+    transparent huge pages to a process that asks (madvise) or always."""
+    lib, version = platform.libc_ver()
+    if lib != "glibc" or tuple(int(x) for x in version.split(".")[:2]) < (2, 35):
+        return False
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled") as f:
+            mode = f.read()
+    except OSError:
+        return False
+    return "[madvise]" in mode or "[always]" in mode
 
 
 def test_quick_bench_writes_every_entry(tmp_path):
@@ -20,6 +35,13 @@ def test_quick_bench_writes_every_entry(tmp_path):
         assert r[name]["gflop_per_step"] > 0
     assert r["batched_vs_loop"] > 0
     assert r["toy_page_faults"]["glibc_default"] >= 0
+    assert r["paper"]["minor_page_faults_per_step"] >= 0  # of the one timed step
+    huge = r["paper_huge_pages"]  # the paper step in a child with glibc's huge pages
+    assert huge["step_ms"] > 0 and 0 < huge["peak_fraction"] < 1
+    assert huge["minor_page_faults_per_step"] >= 0
+    if huge_pages_can_be_asked_for() and r["paper"]["minor_page_faults_per_step"] > 100_000:
+        # 2 MB pages instead of 4 KB: far fewer faults (1.6 million -> 11 thousand here)
+        assert huge["minor_page_faults_per_step"] < r["paper"]["minor_page_faults_per_step"] / 10
     assert r["time_to_miou_090_s"] is None and r["peak_rss_mb"] is None  # slow entries skipped
     for name in ("toy", bench.other_precision("toy", toy)):  # --profile: both toy precisions
         assert r[f"{name}_profile"]["kinds"]["matmul"] > 0

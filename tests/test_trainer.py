@@ -2,6 +2,7 @@
 import json
 import os
 import time
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -76,6 +77,48 @@ def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_keeps_it_consta
     assert seen[:3] == pytest.approx([1e-3, 0.75e-3, 0.5e-3]) and seen[3:] == pytest.approx([1e-3] * 3)
     with pytest.raises(ValueError, match="--era-lr-floor"):
         TrainConfig(era_lr_floor=0.0).validate()
+
+
+class FixedOccupancy(torch.nn.Module):
+    """Stands in for DAENet in `measure`: O_max(p) is the point's x + 0.5 and P_i is the shape's
+    first voxel, so the IoU and the existence rates can be worked out by hand."""
+
+    def forward(self, voxels, points):
+        o_max = points[..., 0] + 0.5  # (B, P)
+        existence = voxels[:, :1, 0, 0].expand(-1, 2)  # (B, 2)
+        return SimpleNamespace(o_max=o_max, existence=existence)
+
+
+def test_measure_scores_the_reconstruction_iou_and_the_existence_rates():
+    # shape 0: O_max = 0.2, 0.6, 0.9 (pred out, in, in) against V[p] = 1, 1, 0 -> IoU 1/3;
+    # shape 1: O_max = 0.6, 0.6, 0.2 against 1, 1, 0 -> IoU 1; P_i: 1 for shape 0, 0 for 1.
+    points = torch.zeros(2, 3, 3)
+    points[0, :, 0] = torch.tensor([0.2, 0.6, 0.9]) - 0.5
+    points[1, :, 0] = torch.tensor([0.6, 0.6, 0.2]) - 0.5
+    values = torch.tensor([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0]])
+    voxels = torch.zeros(2, 2, 2, 2)
+    voxels[0] = 1.0
+    iou, rate = trainer.measure(FixedOccupancy(), voxels, points, values, n_points=3)
+    assert iou == pytest.approx((1 / 3 + 1) / 2)
+    assert rate.tolist() == [0.5, 0.5]
+    iou2, _ = trainer.measure(FixedOccupancy(), voxels, points, values, n_points=2)  # first 2 points
+    assert iou2 == pytest.approx((1 / 2 + 1) / 2)
+
+
+def test_measure_does_not_depend_on_how_many_shapes_a_batch_holds(tiny_data):
+    train, _ = tiny_data
+    torch.manual_seed(0)
+    model = trainer.build_model(TrainConfig(**TINY, voxel_resolution=train.voxels.shape[-1]))
+    with torch.no_grad():  # parts present and templates wide, so that some O_max pass 0.5
+        model.encoder.existence_head.bias += 8.0
+        model.branches.template.biases[-1] += 3.0
+    args = (model, train.voxels, train.points, train.values, 128)
+    reference = trainer.measure(*args, batch_size=len(train.voxels))
+    assert 0.05 < reference[0] < 0.95  # a score the batching could change
+    for batch_size in (1, 3, None):
+        iou, rate = trainer.measure(*args, batch_size=batch_size)
+        assert iou == pytest.approx(reference[0], abs=1e-6)
+        assert torch.allclose(rate, reference[1], atol=1e-6)
 
 
 def test_era_start_ages_and_revives(tmp_path, tiny_data):
