@@ -146,7 +146,11 @@ class TrainConfig:
     affine_weight: float = 0.0  # weight of the release's affine term (losses.affine_loss); paper and release: 0
     # --- optimisation and the training scheme (Section 3.3-3.4) ---
     iters_per_era: int = 1000  # M; paper: 125,000
-    eras: int = 8  # K; paper: 2N = 32
+    # K; paper: 2N = 32. 11 since session 9 (8 before): with the era-end IoU twice as fast,
+    # 11 eras end 7.9 minutes into the main job on 2 threads (9.3 at session 8's slower
+    # speed), inside its 9.5-minute cap, and eras 9-11 lifted every category's mean over 3
+    # seeds (README, "Results"). A 12th would not start at session 8's speed.
+    eras: int = 11
     # Wall-clock cap from the program's start (making the data included), checked at era
     # boundaries: no era starts that would end past it. 9.5 leaves half a minute of the main
     # job's 10 for the final scores and figures (under 10 s in the quick start). None = no cap.
