@@ -17,7 +17,8 @@ Measures, in one run, and prints a table (and `--json FILE`):
   per-branch Python loop on the same weights, as a ratio of step times;
 - (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
   default run, `python trainer.py`, read from its `history.json` (`test_miou` per era);
-- with `--profile`, where the toy step's time goes: `torch.profiler`'s self time per
+- with `--profile`, where the toy step's time goes (and, without `--quick`, the paper
+  step's): `torch.profiler`'s self time per
   operator, summed into kinds (matmuls and convolutions, which do the counted work, against
   the activations, forward and backward, copies and the rest, which only move memory).
 
@@ -244,12 +245,12 @@ def op_kind(name: str) -> str:
     return "other"
 
 
-def profile_step(cfg: TrainConfig, steps: int = PROFILE_STEPS) -> dict:
-    """Self CPU time per step of the toy step's operators: {"step_ms", "ops": [(name, ms)],
+def profile_step(cfg: TrainConfig, steps: int = PROFILE_STEPS, warmup: int = PROFILE_WARMUP) -> dict:
+    """Self CPU time per step of the step's operators: {"step_ms", "ops": [(name, ms)],
     "kinds": {kind: ms}}. Self times exclude the operators an operator calls, so they add up
     to the step (the profiler's own overhead included: the step runs slower under it)."""
     step = build_step(cfg)[2]
-    for _ in range(PROFILE_WARMUP):
+    for _ in range(warmup):
         step()
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(steps):
@@ -369,10 +370,13 @@ def main(argv=None) -> int:
           f"{huge['minor_page_faults_per_step']:.0f} page faults/step")
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
-    if args.profile:  # both precisions of the toy step
+    if args.profile:  # both precisions of the toy step; the paper's (seconds a step) without --quick
         for name, cfg in runs[:2]:
             results[f"{name}_profile"] = p = profile_step(cfg)
             print_profile(name, p)
+        if not args.quick:
+            results["paper_profile"] = p = profile_step(paper, steps=1, warmup=1)
+            print_profile("paper", p)
     results.update({"peak_rss_mb": None, "time_to_miou_090_s": None})
     if not args.quick:
         with tempfile.TemporaryDirectory() as tmp:
