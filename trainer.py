@@ -401,7 +401,10 @@ def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
         return fail(e)
     protocol = "transductive" if cfg.transductive else "held-out"
     n_test = f"{len(test)} test shapes ({protocol})" if test is not None else "no test file"
-    print(f"DAE-Net on {cfg.data_name()}: {len(train)} training shapes, {n_test}, "
+    n_train = f"{len(train)} training shapes"
+    if cfg.transductive and test is not None:  # training_tensors adds them, without labels
+        n_train = f"{len(train) + len(test)} training shapes ({len(train)} + the test shapes, unlabelled)"
+    print(f"DAE-Net on {cfg.data_name()}: {n_train}, {n_test}, "
           f"N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device} "
           f"({'bfloat16' if cfg.bf16 else 'float32'} steps), data ready in {time.time() - t0:.1f} s", flush=True)
     try:

@@ -184,6 +184,21 @@ def test_main_writes_the_run_folder_and_resumes(tmp_path, capsys):
     assert 0.0 <= result["miou"] <= 1.0
 
 
+def test_transductive_trains_on_the_test_shapes_too_and_says_so(tmp_path, tiny_data, capsys):
+    """The paper's protocol: the test shapes join training (occupancies only), and every
+    printed and written score names the protocol."""
+    train, test = tiny_data
+    held_out = trainer.training_tensors(TrainConfig(**TINY, device="cpu"), train, test)
+    both = trainer.training_tensors(TrainConfig(**TINY, device="cpu", transductive=True), train, test)
+    assert len(held_out[0]) == len(train) and len(both[0]) == len(train) + len(test)
+    assert torch.equal(both[0][len(train):], test.voxels) and torch.equal(both[2][:len(train)], train.values)
+    assert trainer.main(tiny_args(tmp_path, n_train=8, n_test=4) + ["--transductive"]) == 0
+    out = capsys.readouterr().out
+    assert "12 training shapes (8 + the test shapes, unlabelled), 4 test shapes (transductive)" in out
+    assert "held-out" not in out and "test mIoU (transductive, 4 shapes)" in out
+    assert json.loads((tmp_path / "metrics.json").read_text())["protocol"] == "transductive"
+
+
 def test_a_second_run_never_replaces_the_first_unless_asked(tmp_path, capsys):
     args = tiny_args(tmp_path)
     assert trainer.main(args) == 0
