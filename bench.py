@@ -153,10 +153,16 @@ def toy_step_page_faults(keep: bool) -> float | None:
     """Minor page faults per default toy step in a fresh child process, with glibc's default
     malloc settings (keep=False) or config.keep_freed_memory's (keep=True; None where the C
     library has no mallopt). A child, because the settings cannot be undone in this one."""
-    out = subprocess.run([sys.executable, "-c", PAGE_FAULTS_CHILD, "keep" if keep else "default"],
-                         check=True, capture_output=True, text=True,
-                         cwd=os.path.dirname(os.path.abspath(__file__))).stdout.split()[-1]
+    out = child_output(PAGE_FAULTS_CHILD, "keep" if keep else "default")
     return None if out == "None" else float(out)
+
+
+def child_output(script: str, *args: str, env: dict | None = None) -> str:
+    """The last line that `python -c script args...` prints, run in a fresh process beside
+    this file (so that it imports this project)."""
+    return subprocess.run([sys.executable, "-c", script, *args], check=True, capture_output=True,
+                          text=True, env=env, cwd=os.path.dirname(os.path.abspath(__file__))
+                          ).stdout.splitlines()[-1].strip()
 
 
 # glibc (2.35 and newer) tunable that madvises malloc's blocks as transparent huge pages,
@@ -190,10 +196,7 @@ def paper_step_with_huge_pages() -> dict:
     """{"step_ms", "minor_page_faults_per_step"} of the paper's float32 step in a child started
     with GLIBC_TUNABLES=HUGE_PAGES_TUNABLE, on as many threads as this process uses."""
     env = {**os.environ, "GLIBC_TUNABLES": HUGE_PAGES_TUNABLE}
-    out = subprocess.run([sys.executable, "-c", PAPER_STEP_CHILD, str(torch.get_num_threads())],
-                         check=True, capture_output=True, text=True, env=env,
-                         cwd=os.path.dirname(os.path.abspath(__file__))).stdout.splitlines()[-1]
-    return json.loads(out)
+    return json.loads(child_output(PAPER_STEP_CHILD, str(torch.get_num_threads()), env=env))
 
 
 def step_flops(step) -> int:
