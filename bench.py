@@ -115,6 +115,11 @@ def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
     return step
 
 
+def paper_config() -> TrainConfig:
+    """The paper's configuration (`trainer.py --paper`) without its time budget: a step, not a run."""
+    return TrainConfig(**{k: v for k, v in PAPER_SETTINGS.items() if k != "minutes"})
+
+
 def build_step(cfg: TrainConfig):
     """The model (seeded weights), a random batch and the training step of configuration cfg."""
     torch.manual_seed(0)
@@ -179,11 +184,10 @@ HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
 PAPER_STEP_CHILD = """
 import json, resource, sys, time, torch
 import bench
-from config import PAPER_SETTINGS, TrainConfig, fast_cpu_settings
+from config import fast_cpu_settings
 fast_cpu_settings()
 torch.set_num_threads(int(sys.argv[1]))
-cfg = TrainConfig(**{k: v for k, v in PAPER_SETTINGS.items() if k != "minutes"})
-step = bench.build_step(cfg)[2]
+step = bench.build_step(bench.paper_config())[2]
 step()
 faults, t0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter()
 step()
@@ -333,7 +337,7 @@ def main(argv=None) -> int:
     peak = matmul_peak_gflops()
     peak_bf16 = matmul_peak_gflops(dtype=torch.bfloat16)  # AMX / AVX512-BF16 where the CPU has it
     toy = TrainConfig()
-    paper = TrainConfig(**{k: v for k, v in PAPER_SETTINGS.items() if k != "minutes"})
+    paper = paper_config()
     print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s "
           f"(bfloat16: {peak_bf16:.1f})", flush=True)
     results = {"threads": torch.get_num_threads(), "matmul_peak_gflops": peak,

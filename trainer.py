@@ -401,9 +401,9 @@ def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
         return fail(e)
     protocol = "transductive" if cfg.transductive else "held-out"
     n_test = f"{len(test)} test shapes ({protocol})" if test is not None else "no test file"
-    n_train = f"{len(train)} training shapes"
-    if cfg.transductive and test is not None:  # training_tensors adds them, without labels
-        n_train = f"{len(train) + len(test)} training shapes ({len(train)} + the test shapes, unlabelled)"
+    n_seen = len(trainer.tensors[0])  # more than len(train) where training_tensors added the test shapes
+    n_train = f"{n_seen} training shapes" + (
+        f" ({len(train)} + the test shapes, unlabelled)" if n_seen != len(train) else "")
     print(f"DAE-Net on {cfg.data_name()}: {n_train}, {n_test}, "
           f"N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device} "
           f"({'bfloat16' if cfg.bf16 else 'float32'} steps), data ready in {time.time() - t0:.1f} s", flush=True)
