@@ -116,7 +116,8 @@ TIE_NOISE = 1e-6
 
 def part_grids(prims, n_parts: int, resolution: int, cells: str = "max") -> np.ndarray:
     """(K, R, R, R) float32: each part's own R^3 cells, filled by toy_data's `cells` rule
-    ("max": any 64^3 sub-cell inside; "fraction": the share inside; "centre": the centre)."""
+    ("max": any 64^3 sub-cell inside; "fraction": the share inside; "centre": the centre;
+    "grown": "max" with the sub-cells beside the part inside too)."""
     grids = np.zeros((n_parts,) + (resolution,) * 3, dtype=np.float32)
     for k in range(n_parts):
         part = [p for p in prims if p.label == k]

@@ -114,8 +114,18 @@ class TrainConfig:
     # of its 64^3 sub-cells is inside (max-pooled, like the paper's data; parts grow by up
     # to a cell), "centre" = its centre is inside (no growth; it trained chairs worse,
     # README "What was tried"), "fraction" = V and the query cells as "max", each V[p] the
-    # share of its cell inside (a soft target; not the paper's binary data).
+    # share of its cell inside (a soft target; not the paper's binary data), "grown" = "max"
+    # with every 64^3 sub-cell beside an inside one inside too, so every labelled surface
+    # point lies in an inside cell (toy_data.make_toy_set).
     toy_cells: str = "max"
+    # Move each training query point to a uniform random place inside its cell of the
+    # sample grid, with the cell's own target V[p] (a voxel's occupancy holds at every place
+    # in it), instead of always the cell centre. The labelled surface points that are scored
+    # lie between cell centres, where a network fitted only at the centres is unconstrained
+    # (diagnose.py's unclaimed points). On, it cut those points on the test chairs (3.0%
+    # against 4.0%) and trained chairs worse (README, "What was tried"), so it is off. The
+    # era-end IoU is measured at the centres either way.
+    query_jitter: bool = False
     transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
     # --- network ---
     # N; paper: 16 (8 for categories with few parts). 12 segments the toy chairs and tables
@@ -188,6 +198,10 @@ class TrainConfig:
     # `test_miou`, for the curves and bench.py's quality clock). It never steers training:
     # keep/revert uses the training reconstruction only. About a second per era.
     track_test_miou: bool = True
+
+    def query_cell_size(self) -> float:
+        """The width of a query cell when `query_jitter` is on (trainer.sample_batch), else 0."""
+        return 1.0 / self.sample_resolution if self.query_jitter else 0.0
 
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",

@@ -1,7 +1,7 @@
 """Why a score is what it is: where a trained model's co-segmentation goes wrong.
 
 The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
-it the three ways that explained the toy runs of this project (README, "Reading it honestly"):
+it the four ways that explained the toy runs of this project (README, "Reading it honestly"):
 
 1. **By structure.** The toy shapes carry a structure id (`chair/arms/4legs`,
    `lamp/arc/cone`, ...). A structure that scores far below the others points at the data
@@ -18,6 +18,13 @@ it the three ways that explained the toy runs of this project (README, "Reading 
    carries the label it was given, in cells of the grid the run trained on: wrong points
    within a cell or two of that part are a boundary that bleeds (a part's branch reaching
    over its neighbour's edge), far ones are a branch that means another part there.
+
+4. **Unclaimed points.** A labelled point where every O_i is below UNCLAIMED_BELOW lies
+   where the network reconstructs no surface, and its argmax picks among near-zero values:
+   often the branch of an absent optional part, whose G_i is high there and whose small
+   P_i is still larger than the others' O_i. This counts them on the test shapes and, for
+   comparison, on as many training shapes: if the training shapes have them too, the
+   network is imprecise between the cell centres it is fitted at, not only on new shapes.
 
 It also prints the mIoU when the argmax ignores the branches a shape's own P_i says are
 absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's label
@@ -37,8 +44,20 @@ from collections import Counter, defaultdict
 
 import numpy as np
 
-from evaluate import PAPER_EXISTENCE_THRESHOLD, label_parts, load_run
+from evaluate import PAPER_EXISTENCE_THRESHOLD, label_parts, load_run, segment_with_best
 from metrics import mean_iou, per_shape_part_iou
+from shapes import subset
+
+
+# max_i O_i(p) at or below this: no branch puts the point inside. 0.1 lies far below the 0.5
+# that decides inside, so the argmax there compares values that all say "empty".
+UNCLAIMED_BELOW = 0.1
+
+
+def unclaimed(model, shapes) -> np.ndarray:
+    """(sum Q_s,) bool: the labelled points of `shapes` where max_i O_i(p) <= UNCLAIMED_BELOW."""
+    _, _, best = segment_with_best(model, shapes)
+    return np.concatenate(best) <= UNCLAIMED_BELOW
 
 
 def by_structure(iou: np.ndarray, structures: list, depth: int | None = None) -> list:
@@ -123,7 +142,19 @@ def print_wrong_points(labels, test, resolution: int) -> None:
               f"{len(d) - len(near)} on shapes that lack the predicted part")
 
 
-def print_diagnosis(model, test, depth: int | None, resolution: int) -> None:
+def print_unclaimed(model, labels, test, train) -> None:
+    """Section 4 of the docstring; `train` may be None or lack surface points (then skipped)."""
+    here = unclaimed(model, test)
+    wrong = np.concatenate(labels.predicted) != np.concatenate(test.surface_labels)
+    line = (f"unclaimed points (every O_i <= {UNCLAIMED_BELOW}): {here.sum()} of {len(here)} "
+            f"({here.mean():.1%}), {(here & wrong).sum()} of the {wrong.sum()} wrong points")
+    if train is not None and train.surface_points is not None:
+        seen = unclaimed(model, subset(train, range(min(len(test), len(train)))))
+        line += f"; on {min(len(test), len(train))} training shapes {seen.mean():.1%}"
+    print(line)
+
+
+def print_diagnosis(model, test, depth: int | None, resolution: int, train=None) -> None:
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
     iou = per_shape_part_iou(labels.predicted, truth, len(names))  # (S, K)
@@ -146,6 +177,7 @@ def print_diagnosis(model, test, depth: int | None, resolution: int) -> None:
         else:
             print()
     print_wrong_points(labels, test, resolution)
+    print_unclaimed(model, labels, test, train)
     gated = label_parts(model, test, existence_gate=PAPER_EXISTENCE_THRESHOLD)
     print(f"mIoU if the argmax ignored branches with P_i < {PAPER_EXISTENCE_THRESHOLD} "
           f"(a diagnostic, not the paper's rule): "
@@ -160,13 +192,13 @@ def main(argv=None) -> int:
                     help="group structure ids by their first DEPTH fields (default: all)")
     args = ap.parse_args(argv)
     try:
-        model, cfg, _, _, test = load_run(args.checkpoint, data=args.data)
+        model, cfg, _, train, test = load_run(args.checkpoint, data=args.data)
         if test is None or test.surface_labels is None:
             raise ValueError("the run has no labelled test shapes to diagnose")
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"diagnose.py: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print_diagnosis(model, test, args.depth, cfg.sample_resolution)
+    print_diagnosis(model, test, args.depth, cfg.sample_resolution, train)
     return 0
 
 

@@ -140,15 +140,23 @@ def segment(model, shapes, batch_size: int = LABEL_BATCH, unsure_below: float | 
     post-processing (`reassign_unsure_points`). With `existence_gate`, a diagnostic that is
     NOT the paper's rule (`diagnose.py`): the argmax skips the branches of a shape whose P_i
     is below the gate (all of them stay if none passes). Returns (list of (Q_s,) int arrays,
-    (S, N)). Shapes with different point counts are padded within a batch; padding is
-    dropped after.
+    (S, N)); `segment_with_best` also returns max_i O_i of every point.
     """
+    branches, existence, _ = segment_with_best(model, shapes, batch_size, unsure_below, existence_gate)
+    return branches, existence
+
+
+def segment_with_best(model, shapes, batch_size: int = LABEL_BATCH, unsure_below: float | None = None,
+                      existence_gate: float | None = None) -> tuple[list, np.ndarray, list]:
+    """`segment`, and the (Q_s,) float arrays of every point's max_i O_i(p) (the value the
+    argmax took; with `existence_gate`, over the branches that stay). Shapes with different
+    point counts are padded within a batch; padding is dropped after."""
     import torch  # the clustering above and metrics.py are numpy only
 
     if shapes.surface_points is None:
         raise ValueError("this data set has no labelled surface points to segment")
     device = next(model.parameters()).device
-    branches, existence = [], []
+    branches, existence, bests = [], [], []
     model.eval()
     with torch.no_grad():
         for start in range(0, len(shapes), batch_size):
@@ -171,9 +179,10 @@ def segment(model, shapes, batch_size: int = LABEL_BATCH, unsure_below: float | 
                 if unsure_below is not None:
                     b = reassign_unsure_points(b, best[k, :len(p)], np.asarray(p), unsure_below)
                 branches.append(b)
+                bests.append(best[k, :len(p)])
             existence.append(out.existence.cpu().numpy())
     model.train()
-    return branches, np.concatenate(existence)
+    return branches, np.concatenate(existence), bests
 
 
 @dataclass

@@ -20,7 +20,7 @@ Shape legend: S shapes, R resolution, P query points, Q surface points.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -71,6 +71,16 @@ class ShapeSet(torch.utils.data.Dataset):
 
     def __getitem__(self, s):
         return self.voxels[s], self.points[s], self.values[s]
+
+
+def subset(shapes: ShapeSet, indices) -> ShapeSet:
+    """The ShapeSet of the chosen shapes only, in the order of `indices` (a list of ints)."""
+    indices = list(indices)
+    pick = lambda xs: None if xs is None else [xs[i] for i in indices]
+    return replace(shapes, voxels=shapes.voxels[indices], points=shapes.points[indices],
+                   values=shapes.values[indices], surface_points=pick(shapes.surface_points),
+                   surface_labels=pick(shapes.surface_labels), names=pick(shapes.names),
+                   structures=pick(shapes.structures))
 
 
 # ----------------------------------------------------------------------------- checking a set

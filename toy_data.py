@@ -45,7 +45,7 @@ DEFAULT_CATEGORY = "chair"  # four parts, one optional: the richest showcase
 SPLITS = ("train", "test")
 BASE_RESOLUTIONS = (32, 64)  # grids the primitives are evaluated on (paper: 64^3)
 DEFAULT_BASE_RESOLUTION = 64
-CELL_RULES = ("max", "centre", "fraction")  # how a coarse cell is filled (make_toy_set's `cells`)
+CELL_RULES = ("max", "centre", "fraction", "grown")  # how a coarse cell is filled (make_toy_set's `cells`)
 
 # Thinnest allowed primitive: 1.5 cells at 16^3 (1.5 / 16 ~ 0.094), so every part shows
 # up in the coarse grid a CPU run trains on. Shapes with a thinner primitive are redrawn.
@@ -278,6 +278,8 @@ def cell_grid(prims, R, cells, fine=None, base_resolution=DEFAULT_BASE_RESOLUTIO
     if cells == "centre":
         return occupancy(prims, R)
     fine = occupancy(prims, base_resolution) if fine is None else fine
+    if cells == "grown":  # every sub-cell beside an inside one counts as inside, then "max"
+        fine = _dilate(fine)
     pool = mean_pool_grid if cells == "fraction" else max_pool_grid
     return pool(fine, fine.shape[0] // R)
 
@@ -348,10 +350,14 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
     "max", occupied if any of its base_resolution^3 sub-cells is (max-pooled, so thin parts
     survive; every part grows by up to one coarse cell), "centre", occupied if its centre
     is inside (no growth; MIN_THICKNESS keeps every part at least one cell centre thick at
-    16^3), or "fraction": V and the query cells as "max", but each query value V[p] is the
+    16^3), "fraction": V and the query cells as "max", but each query value V[p] is the
     fraction of the cell's sub-cells that are inside, in [0, 1] (a soft target whose 0.5
-    level lies on the true surface, not up to a cell outside it). Part labels and surface
-    points do not depend on it."""
+    level lies on the true surface, not up to a cell outside it), or "grown": as "max" after
+    every sub-cell beside an inside one is counted inside, so that every labelled surface
+    point lies in an inside cell of V, as a voxelisation that fills every voxel the surface
+    passes through would have it; "max" leaves about 12% of them in empty cells (a face within
+    an eighth of a coarse cell past its last inside sub-cell centre). Part labels and
+    surface points do not depend on it."""
     _check_choice("category", category, CATEGORIES)
     _check_choice("split", split, SPLITS)
     _check_choice("base_resolution", base_resolution, BASE_RESOLUTIONS)
@@ -372,8 +378,9 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
         prims, structure = draw_shape(category, rng)  # the first draws of shape i's stream
         fine = occupancy(prims, base_resolution)  # (Rb, Rb, Rb)
         # V is binary: "fraction" keeps max-pooled voxels and changes only the values V[p]
-        voxels.append(cell_grid(prims, voxel_resolution, "centre" if cells == "centre" else "max", fine))
-        sampled = cell_grid(prims, sample_resolution, "max", fine)  # (Rs, Rs, Rs)
+        binary = cells if cells in ("centre", "grown") else "max"  # the rule of V and the query cells
+        voxels.append(cell_grid(prims, voxel_resolution, binary, fine))
+        sampled = cell_grid(prims, sample_resolution, "grown" if cells == "grown" else "max", fine)  # (Rs, Rs, Rs)
         queried = sample_query_cells(sampled, n_points, rng)  # (P,)
         if cells == "centre":  # the same shapes and surface points: `rng` moved on as above
             sampled = cell_grid(prims, sample_resolution, "centre")  # (Rs, Rs, Rs)

@@ -76,14 +76,22 @@ def training_tensors(cfg: TrainConfig, train: ShapeSet, test: ShapeSet):
     return cat("voxels"), cat("points"), cat("values")
 
 
-def sample_batch(voxels, points, values, batch_size, n_points, gen):
-    """B random shapes and n_points random query points of each: (B,R,R,R), (B,n,3), (B,n)."""
+def sample_batch(voxels, points, values, batch_size, n_points, gen, cell_size: float = 0.0):
+    """B random shapes and n_points random query points of each: (B,R,R,R), (B,n,3), (B,n).
+
+    With `cell_size` (the width 1/R of the grid the points are the cell centres of), every
+    point moves to a uniform random place within its own cell; its target stays the cell's
+    value V[p], which is the occupancy of every place in that cell (see `TrainConfig.query_jitter`).
+    """
     S, P = values.shape
     shapes = torch.randint(S, (batch_size,), generator=gen).to(voxels.device)  # (B,)
     idx = torch.randint(P, (batch_size, n_points), generator=gen).to(voxels.device)  # (B, n)
     # index_select and one advanced index: both far cheaper than points[shapes] on the CPU
     rows = shapes.unsqueeze(1)  # (B, 1)
-    return voxels.index_select(0, shapes), points[rows, idx], values[rows, idx]
+    p = points[rows, idx]  # (B, n, 3)
+    if cell_size:
+        p = p + (torch.rand(p.shape, generator=gen) - 0.5).to(p.device) * cell_size
+    return voxels.index_select(0, shapes), p, values[rows, idx]
 
 
 # ----------------------------------------------------------------------------- era-end measures
@@ -222,7 +230,8 @@ class Trainer:
         for k in range(cfg.iters_per_era):
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
                 raise Interrupted(f"stopped by Ctrl-C before step {k + 1} of era {self.era + 1}")
-            V, p, target = sample_batch(*self.tensors, cfg.batch_size, cfg.points_per_shape, self.gen)
+            V, p, target = sample_batch(*self.tensors, cfg.batch_size, cfg.points_per_shape, self.gen,
+                                        cfg.query_cell_size())
             with step_precision(cfg):
                 out = model(V, p)
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0

@@ -44,6 +44,7 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 from meshes import (PART_COLOURS, TEMPLATE_HALF, TEMPLATE_RESOLUTION, WORLD_HALF, Mesh,
                     branch_rgb, evaluating, existence_rates, grid_points, mean_latents, merge,
                     parts_after, reconstructions, surface, write_mesh_ply)
+from shapes import subset
 
 # --- Constants --------------------------------------------------------------------------
 
@@ -115,15 +116,6 @@ def save(fig: Figure, path: str) -> str:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=DPI)  # a .png through matplotlib's Agg renderer
     return path
-
-
-def subset(shapes, indices: list):
-    """The ShapeSet of the chosen shapes only (so only the drawn shapes are evaluated)."""
-    pick = lambda xs: None if xs is None else [xs[i] for i in indices]
-    return replace(shapes, voxels=shapes.voxels[indices], points=shapes.points[indices],
-                   values=shapes.values[indices], surface_points=pick(shapes.surface_points),
-                   surface_labels=pick(shapes.surface_labels), names=pick(shapes.names),
-                   structures=pick(shapes.structures))
 
 
 def varied_shapes(shapes, n: int) -> list:

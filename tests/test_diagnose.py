@@ -57,6 +57,7 @@ def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, ca
     out = capsys.readouterr().out
     assert "by structure" in out and "chair/" in out and "optional part 'arms'" in out
     assert "not the paper's rule" in out and "confusion (rows: true part" in out
+    assert "unclaimed points (every O_i <= 0.1)" in out and "training shapes" in out
     assert diagnose.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("diagnose.py:") and len(err.splitlines()) == 1
@@ -86,3 +87,33 @@ def test_the_existence_gate_skips_absent_branches_only():
     assert all((g == 0).all() for g in gated)  # ... unless P_1 = 0.4 < 0.5 removes it
     everything, _ = segment(model, shapes, existence_gate=1.5)  # no branch passes: none removed
     assert all((e == p).all() for e, p in zip(everything, plain))
+
+
+def test_unclaimed_points_are_those_where_every_branch_says_empty():
+    import math
+
+    import torch
+
+    from branches import DAENet
+    from evaluate import segment_with_best
+    from shapes import subset
+    from toy_data import make_toy_set
+
+    torch.manual_seed(0)
+    shapes = make_toy_set("chair", "test", n_shapes=3, n_surface=32, base_resolution=32)
+    model = DAENet(n_branches=2, resolution=16, encoder_width=2, hidden=8)
+    with torch.no_grad():
+        model.encoder.existence_head.weight.zero_()
+        # P = (0.05, 0.3) for every shape (P_i = sigmoid(bias - 8), encoder.py)
+        model.encoder.existence_head.bias.copy_(
+            torch.tensor([8 + math.log(0.05 / 0.95), 8 + math.log(0.3 / 0.7)]))
+        for i, G in enumerate([1.0, 0.0]):  # G_0 = 1 and G_1 = 0 everywhere: O = (0.05, 0)
+            model.branches.template.weights[-1][i].zero_()
+            model.branches.template.biases[-1][i].fill_(20.0 if G else -20.0)
+    _, _, best = segment_with_best(model, shapes)
+    assert all(np.allclose(b, 0.05, atol=1e-4) for b in best)
+    assert diagnose.unclaimed(model, shapes).all()  # 0.05 <= UNCLAIMED_BELOW at every point
+    with torch.no_grad():  # G_1 = 1 too: O_1 = 0.3 > 0.1 everywhere, nothing unclaimed
+        model.branches.template.biases[-1][1].fill_(20.0)
+    assert not diagnose.unclaimed(model, shapes).any()
+    assert len(diagnose.unclaimed(model, subset(shapes, [2, 0]))) == 64

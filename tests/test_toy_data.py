@@ -131,6 +131,40 @@ def test_fraction_filled_cells_change_only_the_query_values(category):
     assert (v == 1).any()
 
 
+def test_a_grown_cell_takes_in_the_sub_cells_beside_the_part():
+    # The 0.3 cube's 64^3 sub-cells inside are 22..41 per axis; grown, 21..42, which reach
+    # the coarse cells 5..10 as max-pooling does (21 // 4 = 5, 42 // 4 = 10): no change here.
+    # A box whose face x = 3/16 + 1/256 lies inside coarse cell 11 (x from 3/16 to 4/16) but
+    # short of its first sub-cell centre (3/16 + 1/128) leaves that cell empty by "max";
+    # "grown" fills it, as the cell holds part of the box.
+    cube = [box((0, 0, 0), (0.3, 0.3, 0.3), 0)]
+    assert toy_data.cell_grid(cube, 16, "grown").sum() == 6 ** 3
+    half = 3 / 16 + 1 / 256
+    wider = [box((half / 2 - 0.075, 0, 0), (half + 0.15, 0.3, 0.3), 0)]  # x from -0.15 to `half`
+    assert toy_data.cell_grid(wider, 16, "max")[11].sum() == 0
+    assert toy_data.cell_grid(wider, 16, "grown")[11].sum() == 6 * 6
+
+
+@pytest.mark.parametrize("category", list(CATEGORIES))
+def test_grown_cells_hold_every_labelled_surface_point(category):
+    pooled = make_toy_set(category, **SMALL)
+    grown = make_toy_set(category, **SMALL, cells="grown")
+    assert all(np.array_equal(a, b) for a, b in zip(pooled.surface_points, grown.surface_points))
+    assert (pooled.voxels <= grown.voxels).all() and grown.voxels.sum() > pooled.voxels.sum()
+    missing = []
+    for s in range(len(grown)):
+        cells = _cells(grown.surface_points[s], 16)
+        for shapes, out in ((pooled, missing), (grown, None)):
+            inside = shapes.voxels[s].numpy()[cells[:, 0], cells[:, 1], cells[:, 2]]
+            if out is None:
+                assert inside.all()  # every scored point lies in a cell of V that is inside
+            else:
+                out.append(1 - inside.mean())
+        looked_up = grown.voxels[s].numpy()[tuple(_cells(grown.points[s].numpy(), 16).T)]
+        assert np.array_equal(looked_up, grown.values[s].numpy())  # V[p] is V at the query cell
+    assert np.mean(missing) > 0.02  # "max" leaves some of them in empty cells
+
+
 @pytest.mark.parametrize("category", list(CATEGORIES))
 def test_centre_filled_cells_keep_the_shapes_and_the_queries_consistent(category):
     pooled = make_toy_set(category, **SMALL)
@@ -256,3 +290,16 @@ def test_a_mirrored_primitive_is_the_mirror_image():
     mirror = np.array([-1.0, 1.0, 1.0])
     assert np.allclose(toy_data.mirrored_x(prim).depth(points * mirror), prim.depth(points))
     assert (prim.depth(points) > 0).sum() > 50  # the test really probes the inside
+
+
+def test_subset_keeps_the_chosen_shapes_in_order():
+    from shapes import subset
+
+    shapes = make_toy_set("chair", **SMALL)
+    two = subset(shapes, [3, 1])
+    assert len(two) == 2 and two.names == [shapes.names[3], shapes.names[1]]
+    assert torch.equal(two.voxels[0], shapes.voxels[3]) and torch.equal(two.values[1], shapes.values[1])
+    assert np.array_equal(two.surface_points[0], shapes.surface_points[3])
+    assert two.structures == [shapes.structures[3], shapes.structures[1]]
+    assert two.part_names == shapes.part_names
+    assert len(subset(shapes, range(2))) == 2  # any iterable of indices

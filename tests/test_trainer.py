@@ -242,7 +242,7 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
 @pytest.mark.parametrize("args, message", [
     (["--branches", "0"], "branches"),
     (["--category", "spaceship"], "unknown toy category"),
-    (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre', 'fraction']"),
+    (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre', 'fraction', 'grown']"),
     (["--era-lr-floor", "1.5"], "--era-lr-floor must be in (0, 1]"),
 ])
 def test_bad_options_exit_with_status_2(capsys, args, message):
@@ -297,3 +297,22 @@ def test_native_bf16_is_read_from_the_cpu_flags(tmp_path):
     cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f amx_bf16 amx_tile\n")
     assert config.cpu_has_native_bf16(str(cpuinfo))
     assert not config.cpu_has_native_bf16(str(tmp_path / "absent"))
+
+
+def test_query_jitter_moves_each_point_within_its_own_cell_and_keeps_its_target():
+    # four shapes of 3 query points at the centres of 1/4-wide cells (R = 4)
+    R = 4
+    centres = (torch.randint(R, (4, 3, 3), generator=torch.Generator().manual_seed(1)) + 0.5) / R - 0.5
+    values = torch.tensor([[1.0, 0.0, 1.0]] * 4)
+    voxels = torch.zeros(4, R, R, R)
+    at_centres = trainer.sample_batch(voxels, centres, values, 8, 5, torch.Generator().manual_seed(0))
+    jittered = trainer.sample_batch(voxels, centres, values, 8, 5, torch.Generator().manual_seed(0),
+                                    cell_size=1.0 / R)
+    moved = jittered[1] - at_centres[1]  # the same shapes and points were drawn: only the jitter differs
+    assert torch.equal(jittered[2], at_centres[2]) and torch.equal(jittered[0], at_centres[0])
+    assert moved.abs().max() <= 0.5 / R and moved.abs().min() > 0  # inside the cell, and moved
+    assert moved.abs().mean() > 0.2 / R  # spread over the cell (uniform: mean 1/4 of the cell)
+    cfg = TrainConfig(sample_resolution=16)
+    assert cfg.query_cell_size() == 0.0  # off: every point at its cell centre, as before
+    cfg.query_jitter = True
+    assert cfg.query_cell_size() == 1 / 16
