@@ -380,10 +380,10 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
         # V is binary: "fraction" keeps max-pooled voxels and changes only the values V[p]
         binary = cells if cells in ("centre", "grown") else "max"  # the rule of V and the query cells
         voxels.append(cell_grid(prims, voxel_resolution, binary, fine))
-        sampled = cell_grid(prims, sample_resolution, "grown" if cells == "grown" else "max", fine)  # (Rs, Rs, Rs)
+        sampled = cell_grid(prims, sample_resolution, "max", fine)  # (Rs, Rs, Rs)
         queried = sample_query_cells(sampled, n_points, rng)  # (P,)
-        if cells == "centre":  # the same shapes and surface points: `rng` moved on as above
-            sampled = cell_grid(prims, sample_resolution, "centre")  # (Rs, Rs, Rs)
+        if cells in ("centre", "grown"):  # the same shapes and surface points: `rng` moved on as above
+            sampled = cell_grid(prims, sample_resolution, cells, fine)  # (Rs, Rs, Rs)
             queried = sample_query_cells(sampled, n_points, np.random.default_rng([*stream, i, 1]))
         if cells == "fraction":  # the same V and query cells as "max"; only V[p] changes
             sampled = cell_grid(prims, sample_resolution, "fraction", fine)  # (Rs, Rs, Rs)

@@ -147,9 +147,12 @@ def test_a_grown_cell_takes_in_the_sub_cells_beside_the_part():
 
 @pytest.mark.parametrize("category", list(CATEGORIES))
 def test_grown_cells_hold_every_labelled_surface_point(category):
-    pooled = make_toy_set(category, **SMALL)
-    grown = make_toy_set(category, **SMALL, cells="grown")
+    # 2,048 query points: more than some shapes' surface band holds, so the draws that top it
+    # up differ between the rules; the surface points must not
+    pooled = make_toy_set(category, **{**SMALL, "n_points": 2048})
+    grown = make_toy_set(category, **{**SMALL, "n_points": 2048}, cells="grown")
     assert all(np.array_equal(a, b) for a, b in zip(pooled.surface_points, grown.surface_points))
+    assert all(np.array_equal(a, b) for a, b in zip(pooled.surface_labels, grown.surface_labels))
     assert (pooled.voxels <= grown.voxels).all() and grown.voxels.sum() > pooled.voxels.sum()
     missing = []
     for s in range(len(grown)):
