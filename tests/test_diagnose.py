@@ -63,22 +63,34 @@ def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, ca
     assert err.startswith("diagnose.py:") and len(err.splitlines()) == 1
 
 
-def test_the_existence_gate_skips_absent_branches_only():
+def shapes_and_model_with_existence(existence: list[float]):
+    """Three small test chairs and an untrained DAENet with one branch per entry of
+    `existence` (each in (0, 1)), whose P_i is that value for every shape: the existence
+    head's weights zeroed and its biases set through P_i = sigmoid(bias - 8) (encoder.py)."""
     import math
 
     import torch
 
     from branches import DAENet
-    from evaluate import segment
     from toy_data import make_toy_set
 
     torch.manual_seed(0)
     shapes = make_toy_set("chair", "test", n_shapes=3, n_surface=32, base_resolution=32)
-    model = DAENet(n_branches=3, resolution=16, encoder_width=2, hidden=8)
+    model = DAENet(n_branches=len(existence), resolution=16, encoder_width=2, hidden=8)
     with torch.no_grad():
-        # P = (1, 0.4, ~0) for every shape: P_i = sigmoid(bias - 8) (encoder.py)
         model.encoder.existence_head.weight.zero_()
-        model.encoder.existence_head.bias.copy_(torch.tensor([30.0, 8 + math.log(0.4 / 0.6), -20.0]))
+        model.encoder.existence_head.bias.copy_(
+            torch.tensor([8 + math.log(p / (1 - p)) for p in existence]))
+    return shapes, model
+
+
+def test_the_existence_gate_skips_absent_branches_only():
+    import torch
+
+    from evaluate import segment
+
+    shapes, model = shapes_and_model_with_existence([1 - 1e-9, 0.4, 1e-12])  # P = (1, 0.4, ~0)
+    with torch.no_grad():
         model.branches.template.biases[-1][1].fill_(20.0)  # G_1 = 1 everywhere: O_1 = 0.4
     plain, existence = segment(model, shapes)
     gated, _ = segment(model, shapes, existence_gate=0.5)
@@ -90,23 +102,13 @@ def test_the_existence_gate_skips_absent_branches_only():
 
 
 def test_unclaimed_points_are_those_where_every_branch_says_empty():
-    import math
-
     import torch
 
-    from branches import DAENet
     from evaluate import segment_with_best
     from shapes import subset
-    from toy_data import make_toy_set
 
-    torch.manual_seed(0)
-    shapes = make_toy_set("chair", "test", n_shapes=3, n_surface=32, base_resolution=32)
-    model = DAENet(n_branches=2, resolution=16, encoder_width=2, hidden=8)
+    shapes, model = shapes_and_model_with_existence([0.05, 0.3])
     with torch.no_grad():
-        model.encoder.existence_head.weight.zero_()
-        # P = (0.05, 0.3) for every shape (P_i = sigmoid(bias - 8), encoder.py)
-        model.encoder.existence_head.bias.copy_(
-            torch.tensor([8 + math.log(0.05 / 0.95), 8 + math.log(0.3 / 0.7)]))
         for i, G in enumerate([1.0, 0.0]):  # G_0 = 1 and G_1 = 0 everywhere: O = (0.05, 0)
             model.branches.template.weights[-1][i].zero_()
             model.branches.template.biases[-1][i].fill_(20.0 if G else -20.0)
