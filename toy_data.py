@@ -355,9 +355,9 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
     level lies on the true surface, not up to a cell outside it), or "grown": as "max" after
     every sub-cell beside an inside one is counted inside, so that every labelled surface
     point lies in an inside cell of V, as a voxelisation that fills every voxel the surface
-    passes through would have it; "max" leaves about 12% of them in empty cells (a face within
-    an eighth of a coarse cell past its last inside sub-cell centre). Part labels and
-    surface points do not depend on it."""
+    passes through would have it; "max" leaves about 12% of them in empty cells (where a
+    face ends within the first eighth of a cell, short of its first sub-cell centre). Part
+    labels and surface points do not depend on it."""
     _check_choice("category", category, CATEGORIES)
     _check_choice("split", split, SPLITS)
     _check_choice("base_resolution", base_resolution, BASE_RESOLUTIONS)
@@ -382,7 +382,7 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
         voxels.append(cell_grid(prims, voxel_resolution, binary, fine))
         sampled = cell_grid(prims, sample_resolution, "max", fine)  # (Rs, Rs, Rs)
         queried = sample_query_cells(sampled, n_points, rng)  # (P,)
-        if cells in ("centre", "grown"):  # the same shapes and surface points: `rng` moved on as above
+        if binary != "max":  # the same shapes and surface points: `rng` moved on as above
             sampled = cell_grid(prims, sample_resolution, cells, fine)  # (Rs, Rs, Rs)
             queried = sample_query_cells(sampled, n_points, np.random.default_rng([*stream, i, 1]))
         if cells == "fraction":  # the same V and query cells as "max"; only V[p] changes
