@@ -199,6 +199,11 @@ class TrainConfig:
     # keep/revert uses the training reconstruction only. About a second per era.
     track_test_miou: bool = True
 
+    def protocol(self) -> str:
+        """Which shapes the test scores are of, as every printed and written score names it:
+        "transductive" (the paper's protocol, trained on too) or "held-out" (never seen)."""
+        return "transductive" if self.transductive else "held-out"
+
     def query_cell_size(self) -> float:
         """The width of a query cell when `query_jitter` is on (trainer.sample_batch), else 0."""
         return 1.0 / self.sample_resolution if self.query_jitter else 0.0

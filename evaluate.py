@@ -321,7 +321,7 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"evaluate.py: {' '.join(str(e).split())}", file=sys.stderr)  # one line, no traceback
         return 2
-    protocol = "transductive" if cfg.transductive else "held-out"
+    protocol = cfg.protocol()
     report(model, test, protocol, args.json)
     if args.figures is not None and test is not None:
         import os

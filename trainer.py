@@ -303,7 +303,7 @@ class Trainer:
             write_json(self.history, os.path.join(self.dir, "history.json"))
         first_era = self.era
         resumed_seconds = self.history[-1].get("elapsed_s", 0.0) if self.history else 0.0
-        protocol = "transductive" if cfg.transductive else "held-out"
+        protocol = cfg.protocol()
         while self.era < cfg.eras:
             elapsed = time.time() - start
             done = self.era - first_era
@@ -408,7 +408,7 @@ def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
         trainer, train, test = start_run(cfg, resume, overwrite)
     except (FileNotFoundError, ValueError, ImportError) as e:
         return fail(e)
-    protocol = "transductive" if cfg.transductive else "held-out"
+    protocol = cfg.protocol()
     n_test = f"{len(test)} test shapes ({protocol})" if test is not None else "no test file"
     n_seen = len(trainer.tensors[0])  # more than len(train) where training_tensors added the test shapes
     n_train = f"{n_seen} training shapes" + (
