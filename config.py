@@ -110,6 +110,16 @@ class TrainConfig:
     voxel_resolution: int = 16  # encoder input R; paper: 64. 16 trains best per CPU minute (FINDINGS.md)
     sample_resolution: int = 16  # grid the query points come from; paper release: 32 or 64
     points_per_shape: int = 512  # query points per shape per step; paper release: 2,048 at 32^3
+    # Coarse to fine (not in the paper): from this era on (1-based; 0 = never) the training
+    # query points, their targets V[p] and the era-end IoU come from the finer
+    # `fine_resolution` grid, as many points per step. The parts are found on the coarse
+    # grid, which trains them best per CPU minute (FINDINGS.md), and only their boundaries
+    # are drawn on the fine one, whose resolution ceiling is higher (chair 0.961 at 32^3
+    # against 0.928 at 16^3, baseline.resolution_ceiling). The kept era's IoU is measured
+    # again on the fine points before the first fine era, so keep-or-revert compares like
+    # with like (Trainer.era_tensors).
+    fine_from_era: int = 0
+    fine_resolution: int = 32  # the grid of the fine eras; BAE-Net's files hold 16, 32 and 64
     # How a toy cell of V and of the query grid is filled (toy_data.CELL_RULES): "max" = any
     # of its 64^3 sub-cells is inside (max-pooled, like the paper's data; parts grow by up
     # to a cell), "centre" = its centre is inside (no growth; it trained chairs worse,
@@ -204,9 +214,14 @@ class TrainConfig:
         "transductive" (the paper's protocol, trained on too) or "held-out" (never seen)."""
         return "transductive" if self.transductive else "held-out"
 
-    def query_cell_size(self) -> float:
-        """The width of a query cell when `query_jitter` is on (trainer.sample_batch), else 0."""
-        return 1.0 / self.sample_resolution if self.query_jitter else 0.0
+    def query_cell_size(self, resolution: int | None = None) -> float:
+        """The width of a query cell of the `resolution` grid (default: sample_resolution)
+        when `query_jitter` is on (trainer.sample_batch), else 0."""
+        return 1.0 / (resolution or self.sample_resolution) if self.query_jitter else 0.0
+
+    def is_fine_era(self, era: int) -> bool:
+        """Whether era `era` (0-based) trains on the `fine_resolution` grid (`fine_from_era`)."""
+        return self.fine_from_era > 0 and era + 1 >= self.fine_from_era
 
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
@@ -214,7 +229,7 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["seed", "data_seed", "log_every", "threads"]:
+        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
         for name in ["gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
@@ -240,6 +255,10 @@ class TrainConfig:
                 raise ValueError(f"{option(name)} must be 16, 32 or 64, got {getattr(self, name)}")
         if self.sample_resolution > 16 and self.points_per_shape > self.sample_resolution ** 3:
             raise ValueError(f"--points-per-shape {self.points_per_shape} is more than the grid holds")
+        if self.fine_from_era and (self.fine_resolution not in (16, 32, 64)
+                                   or self.fine_resolution <= self.sample_resolution):
+            raise ValueError(f"{option('fine_resolution')} must be 32 or 64 and finer than "
+                             f"--sample-resolution {self.sample_resolution}, got {self.fine_resolution}")
         for name in ("data", "test_data"):
             if getattr(self, name) and not os.path.isfile(getattr(self, name)):
                 raise ValueError(f"{option(name)}: no such file {getattr(self, name)}")

@@ -53,16 +53,18 @@ def build_model(cfg: TrainConfig) -> DAENet:
 
 
 # ----------------------------------------------------------------------------- data
-def load_data(cfg: TrainConfig) -> tuple[ShapeSet, ShapeSet | None]:
+def load_data(cfg: TrainConfig, sample_resolution: int | None = None) -> tuple[ShapeSet, ShapeSet | None]:
     """(training shapes, labelled test shapes): the toy category's splits, or the paper's
-    HDF5 files (`--data`, `--test-data`; no test set without `--test-data`)."""
+    HDF5 files (`--data`, `--test-data`; no test set without `--test-data`), with query
+    points from the `sample_resolution` grid (default: cfg.sample_resolution)."""
+    R = sample_resolution or cfg.sample_resolution
     if cfg.data:
         from paper_data import load_hdf5_set  # needs h5py, which the toy path does not
-        res = dict(sample_resolution=cfg.sample_resolution, voxel_resolution=cfg.voxel_resolution)
+        res = dict(sample_resolution=R, voxel_resolution=cfg.voxel_resolution)
         train = load_hdf5_set(cfg.data, with_labels=False, **res)
         return train, (load_hdf5_set(cfg.test_data, **res) if cfg.test_data else None)
     common = dict(category=cfg.category, seed=cfg.data_seed, voxel_resolution=cfg.voxel_resolution,
-                  sample_resolution=cfg.sample_resolution, cells=cfg.toy_cells)
+                  sample_resolution=R, cells=cfg.toy_cells)
     train = make_toy_set(split="train", n_shapes=cfg.n_train, **common)
     test = make_toy_set(split="test", n_shapes=cfg.n_test, **common)
     return train, test
@@ -180,6 +182,8 @@ class Trainer:
         self.model = build_model(cfg).to(cfg.device)
         self.gen = torch.Generator().manual_seed(cfg.seed)  # batch order
         self.tensors = training_tensors(cfg, train, test)
+        self.fine_tensors = None  # the fine eras' (TrainConfig.fine_from_era), made at the first
+        self.kept_iou_resolution = cfg.sample_resolution  # the grid whose points kept_iou is of
         self.ages = [0] * cfg.branches
         self.history: list[dict] = []
         self.era, self.step = 0, 0
@@ -193,6 +197,7 @@ class Trainer:
         on_gpu = self.cfg.device.startswith("cuda")
         return {"model": self.kept_state, "config": asdict(self.cfg), "era": self.era,
                 "step": self.step, "ages": self.ages, "kept_iou": self.kept_iou,
+                "kept_iou_resolution": self.kept_iou_resolution,
                 "existence_rate": self.existence_rate, "history": self.history,
                 "rng_torch": torch.get_rng_state(), "rng_batches": self.gen.get_state(),
                 # revive draws on the model's device: on a GPU from the CUDA generator
@@ -206,6 +211,7 @@ class Trainer:
         self.kept_state = {k: v.clone() for k, v in self.model.state_dict().items()}
         self.era, self.step, self.ages = ckpt["era"], ckpt["step"], list(ckpt["ages"])
         self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"].cpu()
+        self.kept_iou_resolution = ckpt.get("kept_iou_resolution", self.cfg.sample_resolution)
         self.history = ckpt["history"]
         # RNG states must be CPU byte tensors, whatever map_location did to them
         torch.set_rng_state(ckpt["rng_torch"].cpu())
@@ -213,9 +219,28 @@ class Trainer:
         if ckpt.get("rng_cuda") is not None and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in ckpt["rng_cuda"]])
 
+    def era_tensors(self) -> tuple[tuple, int]:
+        """This era's training tensors and the grid resolution of their query points: the
+        coarse ones, or from `cfg.fine_from_era` on the fine ones (made when first needed, the
+        same shapes with query points from the `cfg.fine_resolution` grid). When the grid
+        changes, the kept era's IoU is measured again on the new points (the model holds the
+        kept weights at an era's start), so that keep-or-revert compares like with like."""
+        cfg = self.cfg
+        if not cfg.is_fine_era(self.era):
+            tensors, resolution = self.tensors, cfg.sample_resolution
+        else:
+            if self.fine_tensors is None:
+                self.fine_tensors = training_tensors(cfg, *load_data(cfg, cfg.fine_resolution))
+            tensors, resolution = self.fine_tensors, cfg.fine_resolution
+        if self.kept_iou is not None and resolution != self.kept_iou_resolution:
+            self.kept_iou, _ = measure(self.model, *tensors, cfg.iou_points_per_shape)
+            self.kept_iou_resolution = resolution
+        return tensors, resolution
+
     def run_era(self) -> dict:
         cfg, model = self.cfg, self.model
         t0 = time.time()
+        tensors, resolution = self.era_tensors()  # before any revive: it may score the kept weights
         # Era start: every branch ages by one; revive the dead ones and the oldest.
         self.ages = [a + 1 for a in self.ages]
         revived, dead = [], []  # without R the first era simply starts from the initial weights
@@ -230,8 +255,8 @@ class Trainer:
         for k in range(cfg.iters_per_era):
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
                 raise Interrupted(f"stopped by Ctrl-C before step {k + 1} of era {self.era + 1}")
-            V, p, target = sample_batch(*self.tensors, cfg.batch_size, cfg.points_per_shape, self.gen,
-                                        cfg.query_cell_size())
+            V, p, target = sample_batch(*tensors, cfg.batch_size, cfg.points_per_shape, self.gen,
+                                        cfg.query_cell_size(resolution))
             with step_precision(cfg):
                 out = model(V, p)
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0
@@ -261,7 +286,7 @@ class Trainer:
             raise FloatingPointError(f"era {self.era + 1}: after its last step the weights "
                                      f"{broken[:3]} are not finite; {self._kept_note()}")
         # Era end: score the reconstruction, keep or revert.
-        iou, rate = measure(model, *self.tensors, cfg.iou_points_per_shape)
+        iou, rate = measure(model, *tensors, cfg.iou_points_per_shape)
         kept = keep_era(iou, self.kept_iou, cfg.keep_tolerance) or not cfg.revive
         if kept:
             self.kept_iou, self.existence_rate = iou, rate
@@ -270,6 +295,7 @@ class Trainer:
             model.load_state_dict(self.kept_state)
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
                   "kept_iou": self.kept_iou, "decision": "keep" if kept else "revert",
+                  "sample_resolution": resolution,
                   "revived": revived, "dead": dead, "ages": list(self.ages),
                   "existence_rate": [round(r, 4) for r in rate.tolist()],
                   "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
@@ -327,6 +353,7 @@ class Trainer:
             print(f"era {r['era'] + 1}/{cfg.eras} step {r['step']} | loss {L['loss']:.4f} "
                   f"sum {L['recon_sum']:.4f} max {L['recon_max']:.4f} deform {L['deform']:.5f} "
                   f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']}"
+                  + (f" ({r['sample_resolution']}^3 points)" if cfg.fine_from_era else "")
                   + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
                   + f" | alive "
                   f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "

@@ -244,6 +244,8 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     (["--category", "spaceship"], "unknown toy category"),
     (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre', 'fraction', 'grown']"),
     (["--era-lr-floor", "1.5"], "--era-lr-floor must be in (0, 1]"),
+    (["--fine-from-era", "2", "--fine-resolution", "16"], "--fine-resolution must be 32 or 64"),
+    (["--fine-from-era", "-1"], "--fine-from-era must be >= 0"),
 ])
 def test_bad_options_exit_with_status_2(capsys, args, message):
     with pytest.raises(SystemExit) as e:
@@ -316,3 +318,43 @@ def test_query_jitter_moves_each_point_within_its_own_cell_and_keeps_its_target(
     assert cfg.query_cell_size() == 0.0  # off: every point at its cell centre, as before
     cfg.query_jitter = True
     assert cfg.query_cell_size() == 1 / 16
+
+
+def on_grid(points: torch.Tensor, R: int) -> bool:
+    """Whether every point is the centre of a cell of the R^3 grid over [-0.5, 0.5]^3."""
+    index = (points + 0.5) * R - 0.5
+    return bool(torch.allclose(index, index.round(), atol=1e-4))
+
+
+def test_fine_eras_train_on_the_fine_grid_and_rescore_the_kept_era_there(tmp_path):
+    cfg = TrainConfig(**{**TINY, "eras": 3}, fine_from_era=2, out=str(tmp_path), device="cpu")
+    t = Trainer(cfg, *trainer.load_data(cfg))
+    assert [cfg.is_fine_era(e) for e in range(3)] == [False, True, True]
+    t.run_era()
+    assert t.fine_tensors is None and t.history[0]["sample_resolution"] == 16
+    t.kept_iou = 0.123  # stands for the kept era's IoU on the coarse points (a tiny run's is 0)
+    tensors, R = t.era_tensors()  # era 2's: made now, and the kept era scored on them
+    assert R == 32 and t.kept_iou_resolution == 32
+    V, p, values = tensors
+    assert torch.equal(V, t.tensors[0])  # the same shapes and voxels V ...
+    assert on_grid(p, 32) and not on_grid(p, 16)  # ... queried at the 32^3 cell centres
+    rescored, _ = trainer.measure(t.model, *tensors, cfg.iou_points_per_shape)
+    assert t.kept_iou == rescored != 0.123
+    assert t.era_tensors()[0] is tensors and t.kept_iou == rescored  # once only
+    t.run_era()
+    t.run_era()
+    assert [r["sample_resolution"] for r in t.history] == [16, 32, 32]
+    assert t.state()["kept_iou_resolution"] == 32
+
+
+def test_a_fine_run_resumes_on_the_fine_grid(tmp_path, capsys):
+    args = tiny_args(tmp_path, eras=2, fine_from_era=2)
+    assert trainer.main(args) == 0
+    assert "(32^3 points)" in capsys.readouterr().out
+    again = Trainer(TrainConfig(**{**TINY, "eras": 3}, fine_from_era=2, out=str(tmp_path), device="cpu"),
+                    *trainer.load_data(TrainConfig(**TINY)))
+    again.resume(str(tmp_path / "checkpoint.pt"))
+    assert again.kept_iou_resolution == 32 and again.fine_tensors is None
+    iou = again.kept_iou
+    again.era_tensors()  # the kept IoU is of the fine grid's points already: not measured again
+    assert again.kept_iou == iou
