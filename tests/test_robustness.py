@@ -292,10 +292,12 @@ def without_times(history):
     return [{k: v for k, v in r.items() if k not in ("seconds", "elapsed_s")} for r in history]
 
 
-def test_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, data):
-    straight = fit(tmp_path / "straight", data, eras=4, iters_per_era=3)
-    fit(tmp_path / "resumed", data, eras=2, iters_per_era=3)
-    resumed = Trainer(TrainConfig(**{**TINY, "eras": 4, "iters_per_era": 3}, out=str(tmp_path / "resumed")), *data)
+@pytest.mark.parametrize("fine_from_era", [0, 2])  # 2: resumed after the first era on the 32^3 points
+def test_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, data, fine_from_era):
+    straight = fit(tmp_path / "straight", data, eras=4, iters_per_era=3, fine_from_era=fine_from_era)
+    fit(tmp_path / "resumed", data, eras=2, iters_per_era=3, fine_from_era=fine_from_era)
+    resumed = Trainer(TrainConfig(**{**TINY, "eras": 4, "iters_per_era": 3}, fine_from_era=fine_from_era,
+                                  out=str(tmp_path / "resumed")), *data)
     resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))
     resumed.fit()
     assert_same_weights(straight.model.state_dict(), resumed.model.state_dict())
