@@ -184,6 +184,7 @@ class Trainer:
         self.tensors = training_tensors(cfg, train, test)
         self.fine_tensors = None  # the fine eras' (TrainConfig.fine_from_era), made at the first
         self.kept_iou_resolution = cfg.sample_resolution  # the grid whose points kept_iou is of
+        self.rescored_kept_iou = None  # the kept IoU measured again on a new grid, for the era's record
         self.ages = [0] * cfg.branches
         self.history: list[dict] = []
         self.era, self.step = 0, 0
@@ -234,7 +235,7 @@ class Trainer:
             tensors, resolution = self.fine_tensors, cfg.fine_resolution
         if self.kept_iou is not None and resolution != self.kept_iou_resolution:
             self.kept_iou, _ = measure(self.model, *tensors, cfg.iou_points_per_shape)
-            self.kept_iou_resolution = resolution
+            self.kept_iou_resolution, self.rescored_kept_iou = resolution, self.kept_iou
         return tensors, resolution
 
     def run_era(self) -> dict:
@@ -295,13 +296,14 @@ class Trainer:
             model.load_state_dict(self.kept_state)
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
                   "kept_iou": self.kept_iou, "decision": "keep" if kept else "revert",
-                  "sample_resolution": resolution,
+                  "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
                   "revived": revived, "dead": dead, "ages": list(self.ages),
                   "existence_rate": [round(r, 4) for r in rate.tolist()],
                   "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
                   "seconds": time.time() - t0}
         self.history.append(record)
         self.era += 1
+        self.rescored_kept_iou = None
         return record
 
     def _kept_note(self) -> str:

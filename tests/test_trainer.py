@@ -344,6 +344,7 @@ def test_fine_eras_train_on_the_fine_grid_and_rescore_the_kept_era_there(tmp_pat
     t.run_era()
     t.run_era()
     assert [r["sample_resolution"] for r in t.history] == [16, 32, 32]
+    assert [r["rescored_kept_iou"] for r in t.history] == [None, rescored, None]
     assert t.state()["kept_iou_resolution"] == 32
 
 
