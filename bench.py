@@ -30,6 +30,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -128,16 +129,21 @@ def build_step(cfg: TrainConfig):
     return model, batch, step_fn(cfg, model, batch)
 
 
-def minor_page_faults_per_step(step, steps: int = 3, warmup: int = 3) -> float:
-    """Minor page faults (first touches of fresh pages, `getrusage`) per call of `step`, after
-    `warmup` uncounted calls (the heap grows to its size in the first few); 0 where the OS
-    does not count them. config.keep_freed_memory is what keeps them near 0 for the toy step."""
+def minor_page_faults_per_step(step, steps: int = 5, warmup: int = 3) -> float:
+    """Minor page faults (first touches of fresh pages, `getrusage`) of a typical call of
+    `step`: the median over `steps` counted calls, after `warmup` uncounted ones (the heap
+    grows to its size in the first few, and now and then later: one step in five or so of
+    session 11's float32 toy step still grew it by a few thousand pages, which a mean would
+    spread over every step); 0 where the OS does not count them. config.keep_freed_memory
+    is what keeps them near 0 for the toy step."""
     for _ in range(warmup):
         step()
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    counts = []
     for _ in range(steps):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         step()
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / steps
+        counts.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    return float(statistics.median(counts))
 
 
 # A fresh process that times nothing: it builds the default toy step and prints its minor
