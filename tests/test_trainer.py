@@ -271,6 +271,18 @@ def test_main_trains_on_the_paper_sample_chairs(tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--data", SAMPLE]) == 0
 
 
+@pytest.mark.skipif(not os.path.isfile(SAMPLE), reason="../shared/data/samplechair is absent")
+def test_the_paper_files_train_coarse_to_fine_on_their_points_32(tmp_path):
+    pytest.importorskip("h5py")
+    cfg = TrainConfig(**{**TINY, "batch_size": 2}, data=SAMPLE, fine_from_era=2, out=str(tmp_path),
+                      device="cpu")
+    t = Trainer(cfg, *trainer.load_data(cfg))
+    t.fit()
+    assert [r["sample_resolution"] for r in t.history] == [16, 32]
+    assert on_grid(t.fine_tensors[1], 32) and not on_grid(t.fine_tensors[1], 16)  # points_32
+    assert torch.equal(t.fine_tensors[0], t.tensors[0])
+
+
 def test_paper_flag_sets_the_papers_settings():
     cfg, _ = config.parse_args(["--paper", "--gamma", "0.01", "--device", "cpu"])
     assert (cfg.branches, cfg.eras, cfg.iters_per_era, cfg.lr, cfg.voxel_resolution) == \
