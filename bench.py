@@ -146,17 +146,22 @@ def minor_page_faults_per_step(step, steps: int = 5, warmup: int = 3) -> float:
     return float(statistics.median(counts))
 
 
+# Counted steps of the fresh-process count: nine, so that its median is a typical step's
+# even when, as with session 11's float32 step, one step in five or so grows the heap.
+PAGE_FAULT_STEPS = 9
+
 # A fresh process that times nothing: it builds the default toy step and prints its minor
 # page faults per step, with glibc's malloc as a process starts (argument "default") or after
 # config.keep_freed_memory ("keep"; it prints None where there is no glibc mallopt).
 PAGE_FAULTS_CHILD = """
 import sys, torch
 import bench
+from bench import PAGE_FAULT_STEPS
 from config import TrainConfig, keep_freed_memory
 torch.set_num_threads(1)
 if sys.argv[1] == "keep" and not keep_freed_memory():
     print("None"); sys.exit()
-print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2]))
+print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2], steps=PAGE_FAULT_STEPS))
 """
 
 
