@@ -117,7 +117,8 @@ class TrainConfig:
     # are drawn on the fine one, whose resolution ceiling is higher (chair 0.961 at 32^3
     # against 0.928 at 16^3, baseline.resolution_ceiling). The kept era's IoU is measured
     # again on the fine points before the first fine era, so keep-or-revert compares like
-    # with like (Trainer.era_tensors).
+    # with like (Trainer.era_tensors). From era 9 on, it trained chairs worse (README, "What
+    # was tried": the parts thinned and the arms went to the seat), so it is off.
     fine_from_era: int = 0
     fine_resolution: int = 32  # the grid of the fine eras; BAE-Net's files hold 16, 32 and 64
     # How a toy cell of V and of the query grid is filled (toy_data.CELL_RULES): "max" = any
