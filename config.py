@@ -251,15 +251,14 @@ class TrainConfig:
             raise ValueError(f"--dead-threshold must be in [0, 1], got {self.dead_threshold}")
         if self.outside_clamp is not None and not 0 <= self.outside_clamp < 1:  # an occupancy
             raise ValueError(f"--outside-clamp must be in [0, 1) or 'none', got {self.outside_clamp}")
-        for name in ("voxel_resolution", "sample_resolution"):
+        for name in ("voxel_resolution", "sample_resolution", "fine_resolution"):
             if getattr(self, name) not in (16, 32, 64):
                 raise ValueError(f"{option(name)} must be 16, 32 or 64, got {getattr(self, name)}")
         if self.sample_resolution > 16 and self.points_per_shape > self.sample_resolution ** 3:
             raise ValueError(f"--points-per-shape {self.points_per_shape} is more than the grid holds")
-        if self.fine_from_era and (self.fine_resolution not in (16, 32, 64)
-                                   or self.fine_resolution <= self.sample_resolution):
-            raise ValueError(f"{option('fine_resolution')} must be 32 or 64 and finer than "
-                             f"--sample-resolution {self.sample_resolution}, got {self.fine_resolution}")
+        if self.fine_from_era and self.fine_resolution <= self.sample_resolution:
+            raise ValueError(f"{option('fine_resolution')} must be finer than --sample-resolution "
+                             f"{self.sample_resolution}, got {self.fine_resolution}")
         for name in ("data", "test_data"):
             if getattr(self, name) and not os.path.isfile(getattr(self, name)):
                 raise ValueError(f"{option(name)}: no such file {getattr(self, name)}")

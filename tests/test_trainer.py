@@ -244,7 +244,8 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     (["--category", "spaceship"], "unknown toy category"),
     (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre', 'fraction', 'grown']"),
     (["--era-lr-floor", "1.5"], "--era-lr-floor must be in (0, 1]"),
-    (["--fine-from-era", "2", "--fine-resolution", "16"], "--fine-resolution must be 32 or 64"),
+    (["--fine-from-era", "2", "--fine-resolution", "16"], "--fine-resolution must be finer than --sample-resolution 16"),
+    (["--fine-resolution", "48"], "--fine-resolution must be 16, 32 or 64"),
     (["--fine-from-era", "-1"], "--fine-from-era must be >= 0"),
 ])
 def test_bad_options_exit_with_status_2(capsys, args, message):
