@@ -156,12 +156,11 @@ PAGE_FAULT_STEPS = 9
 PAGE_FAULTS_CHILD = """
 import sys, torch
 import bench
-from bench import PAGE_FAULT_STEPS
 from config import TrainConfig, keep_freed_memory
 torch.set_num_threads(1)
 if sys.argv[1] == "keep" and not keep_freed_memory():
     print("None"); sys.exit()
-print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2], steps=PAGE_FAULT_STEPS))
+print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2], steps=bench.PAGE_FAULT_STEPS))
 """
 
 
