@@ -15,6 +15,9 @@ INSIDE_MARGIN = 1e-4  # "strictly inside": deeper than float noise on the primit
 # An ellipsoid's area has no closed form; Knud Thomsen's p = 1.6075 approximation is within
 # 1.1%, and the area only shares the surface samples out among a shape's primitives.
 THOMSEN_EXPONENT = 1.6075
+# The 8 corners of the cube [-1, 1]^3, (8, 3): scaled by a primitive's half box, its local
+# bounding box's corners. Made once, not at every call of `world_bounds`.
+UNIT_CORNERS = np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T
 
 
 @dataclass
@@ -35,13 +38,34 @@ class Primitive:
         """Signed depth of each point of p (n, 3): > 0 inside, 0 on the surface, < 0 outside
         (exact in sign, not a Euclidean distance)."""
         q, (a, b, c) = self.local(p), self.size  # (n, 3)
-        if self.kind == "box":
-            return np.min(self.size - np.abs(q), axis=1)
+        if self.kind == "box":  # the least of the three sides' depths (np.min over axis 1 is slower)
+            d = self.size - np.abs(q)  # (n, 3)
+            return np.minimum(np.minimum(d[:, 0], d[:, 1]), d[:, 2])
         if self.kind == "ellipsoid":
             return (1.0 - np.linalg.norm(q / self.size, axis=1)) * self.size.min()
         radial = np.hypot(q[:, 0], q[:, 2])
         radius = a if self.kind == "cylinder" else a + (c - a) * (q[:, 1] + b) / (2 * b)
         return np.minimum(radius - radial, b - np.abs(q[:, 1]))
+
+    def inside_on_grid(self, axes):
+        """(nx, ny, nz) bool: depth > 0 at every point of the grid axes[0] x axes[1] x axes[2]
+        (three 1-D float64 coordinate arrays), the same values as `depth` on the meshgrid.
+
+        An unrotated box, cylinder or frustum is tested axis by axis and broadcast: its
+        local coordinates are world coordinates minus the centre on each axis separately
+        (multiplying by the identity rotation is exact), and min(d_1, d_2) > 0 holds exactly
+        where d_1 > 0 and d_2 > 0, so no (nx * ny * nz, 3) array is made. Anything else is
+        tested point by point."""
+        if self.kind == "ellipsoid" or not np.array_equal(self.rotation, np.eye(3)):
+            xyz = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)  # (nx, ny, nz, 3)
+            return self.depth(xyz.reshape(-1, 3)).reshape(xyz.shape[:3]) > 0
+        qx, qy, qz = (np.asarray(x, dtype=np.float64) - c for x, c in zip(axes, self.centre))
+        qx, qy, qz = qx[:, None, None], qy[None, :, None], qz[None, None, :]  # broadcastable
+        a, b, c = self.size
+        if self.kind == "box":
+            return (a - np.abs(qx) > 0) & (b - np.abs(qy) > 0) & (c - np.abs(qz) > 0)
+        radius = a if self.kind == "cylinder" else a + (c - a) * (qy + b) / (2 * b)
+        return (radius - np.hypot(qx, qz) > 0) & (b - np.abs(qy) > 0)
 
     def half_box(self):  # half-extents of the local bounding box
         a, b, c = self.size
@@ -51,8 +75,7 @@ class Primitive:
         return 2 * self.half_box().min()
 
     def world_bounds(self):  # (2, 3) min and max corners of the world bounding box
-        corners = np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T * self.half_box()
-        world = corners @ self.rotation.T + self.centre  # (8, 3)
+        world = UNIT_CORNERS * self.half_box() @ self.rotation.T + self.centre  # (8, 3)
         return np.stack([world.min(0), world.max(0)])
 
     def area(self):

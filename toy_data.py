@@ -265,9 +265,7 @@ def occupancy(prims, R):
         first = np.clip(np.floor((lo + 0.5) * R - 0.5).astype(int), 0, R - 1)
         last = np.clip(np.ceil((hi + 0.5) * R - 0.5).astype(int), 0, R - 1)
         axes = [cell_centres(np.arange(first[a], last[a] + 1), R) for a in range(3)]
-        xyz = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)  # (nx, ny, nz, 3)
-        inside = p.depth(xyz.reshape(-1, 3)).reshape(xyz.shape[:3]) > 0
-        grid[first[0]:last[0] + 1, first[1]:last[1] + 1, first[2]:last[2] + 1] |= inside
+        grid[first[0]:last[0] + 1, first[1]:last[1] + 1, first[2]:last[2] + 1] |= p.inside_on_grid(axes)
     return grid
 
 
@@ -286,12 +284,13 @@ def cell_grid(prims, R, cells, fine=None, base_resolution=DEFAULT_BASE_RESOLUTIO
 
 def _dilate(grid):
     """3x3x3 binary dilation (cells outside the grid count as empty)."""
-    for axis in range(3):
-        n, pad = grid.shape[axis], [(0, 0)] * 3
-        pad[axis] = (1, 1)
-        padded = np.pad(grid, pad)
-        grid = (padded.take(range(0, n), axis) | padded.take(range(1, n + 1), axis)
-                | padded.take(range(2, n + 2), axis))
+    for axis in range(3):  # a cell is set if it or a neighbour along `axis` is
+        grown = grid.copy()
+        before, after = [slice(None)] * 3, [slice(None)] * 3
+        before[axis], after[axis] = slice(None, -1), slice(1, None)
+        grown[tuple(after)] |= grid[tuple(before)]
+        grown[tuple(before)] |= grid[tuple(after)]
+        grid = grown
     return grid
 
 

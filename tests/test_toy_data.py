@@ -306,3 +306,61 @@ def test_subset_keeps_the_chosen_shapes_in_order():
     assert two.structures == [shapes.structures[3], shapes.structures[1]]
     assert two.part_names == shapes.part_names
     assert len(subset(shapes, range(2))) == 2  # any iterable of indices
+
+
+# The fast grid code (session 12) against the plain definitions it replaced: the toy data
+# must stay bit-identical, or every measured result in the README would silently move.
+def _random_primitive(kind, rng, turn):
+    """A primitive of `kind` near the origin; rotated about x and z by random angles if `turn`."""
+    centre, size = rng.uniform(-0.2, 0.2, 3), rng.uniform(0.05, 0.3, 3)
+    prim = {"box": lambda: box(centre, 2 * size, 0),
+            "cylinder": lambda: cylinder(centre, size[0], 2 * size[1], 0),
+            "frustum": lambda: frustum(centre, size[0], size[2], 2 * size[1], 0),
+            "ellipsoid": lambda: ellipsoid(centre, size, 0)}[kind]()
+    if turn:
+        prim = toy_data.rotated(toy_data.rotated([prim], centre, rng.uniform(-1, 1), axis=0),
+                                (0, 0, 0), rng.uniform(-1, 1), axis=2)[0]
+    return prim
+
+
+@pytest.mark.parametrize("kind", ["box", "cylinder", "frustum", "ellipsoid"])
+@pytest.mark.parametrize("turn", [False, True])
+def test_the_inside_test_on_a_grid_is_depth_above_zero_at_every_grid_point(kind, turn):
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        prim = _random_primitive(kind, rng, turn)
+        axes = [cell_centres(np.arange(rng.integers(0, 8), rng.integers(40, 64)), 64) for _ in range(3)]
+        xyz = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)  # (nx, ny, nz, 3)
+        by_points = prim.depth(xyz.reshape(-1, 3)).reshape(xyz.shape[:3]) > 0
+        on_grid = prim.inside_on_grid(axes)
+        assert on_grid.shape == by_points.shape and np.array_equal(on_grid, by_points)
+        assert 0 < on_grid.sum() < on_grid.size  # the grid crosses the primitive's surface
+
+
+def test_a_box_depth_is_the_least_of_its_three_sides_depths():
+    b = box((0.1, 0.0, 0.0), (0.4, 0.2, 0.6), 0)  # half sides 0.2, 0.1, 0.3
+    q = np.array([[0.1, 0.0, 0.0], [0.25, 0.05, 0.0], [0.1, 0.0, 0.35], [0.5, 0.0, 0.0]])
+    assert np.allclose(b.depth(q), [0.1, 0.05, -0.05, -0.2])  # by hand: min(h - |q - c|)
+
+
+@pytest.mark.parametrize("dtype", [bool, np.uint8, np.float32])
+def test_max_pooling_is_the_max_over_each_coarse_cell(dtype):
+    rng = np.random.default_rng(3)
+    for R, f in [(4, 2), (16, 4), (32, 2), (64, 4), (64, 2)]:
+        grid = (rng.random((R, R, R)) > 0.95).astype(dtype)
+        n = R // f
+        expected = grid.reshape(n, f, n, f, n, f).max(axis=(1, 3, 5))  # the definition
+        pooled = max_pool_grid(grid, f)
+        assert pooled.dtype == grid.dtype and np.array_equal(pooled, expected)
+
+
+def test_dilation_sets_every_cell_with_a_set_cell_in_its_3x3x3_block():
+    rng = np.random.default_rng(5)
+    grid = rng.random((7, 6, 5)) > 0.9
+    padded = np.pad(grid, 1)
+    expected = np.zeros_like(grid)
+    for dx in range(3):  # the definition: any of the 27 neighbours (itself included) is set
+        for dy in range(3):
+            for dz in range(3):
+                expected |= padded[dx:dx + 7, dy:dy + 6, dz:dz + 5]
+    assert np.array_equal(toy_data._dilate(grid), expected)
