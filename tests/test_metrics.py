@@ -185,3 +185,14 @@ def test_exhaustive_search_is_exact_across_many_chunks(monkeypatch):
         assert method == "exhaustive"
         assert ev.mean_iou(ev.apply_mapping(branch, mapping), part, 3) \
             == pytest.approx(brute_force_best(branch, part, 5, 3), abs=1e-12)
+
+
+def test_exhaustive_search_finds_the_best_of_all_mappings_of_seven_branches():
+    # 7 used branches split 3 + 4 (unequal halves), 4 parts: 16,384 mappings, all scored.
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        counts = rng.integers(0, 20, (6, 7, 4)) * (rng.random((6, 7, 4)) < 0.4)
+        mapping = ev._exhaustive_search(counts)
+        every = ev._all_mappings(7, 4)  # (16384, 7)
+        scores = ev.mean_iou_of_mappings(every, counts)
+        assert ev.mean_iou_of_mappings(mapping[None], counts)[0] == pytest.approx(scores.max(), abs=1e-12)
