@@ -10,9 +10,10 @@ Measures, in one run, and prints a table (and `--json FILE`):
   `torch.utils.flop_counter` (every matmul and convolution, forward and backward) divided by
   its time, as a fraction of the peak, and the step's minor page faults (fresh memory that
   the step touches; `config.keep_freed_memory` keeps them near 0);
-- the paper's step again in a fresh process started with glibc's transparent huge pages
-  (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`, HUGE_PAGES_TUNABLE): its activations come from
-  the kernel every step, and 2 MB pages fault 512 times less often than 4 KB ones;
+- (not with `--quick`) the paper's step again in a fresh process started with glibc's
+  transparent huge pages (`GLIBC_TUNABLES=glibc.malloc.hugetlb=1`, HUGE_PAGES_TUNABLE): its
+  activations come from the kernel every step, and 2 MB pages fault 512 times less often
+  than 4 KB ones;
 - the batched branches (one batched matmul per layer, `branches.py`) against a plain
   per-branch Python loop on the same weights, as a ratio of step times;
 - (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
@@ -164,20 +165,31 @@ print(bench.minor_page_faults_per_step(bench.build_step(TrainConfig())[2], steps
 """
 
 
-def toy_step_page_faults(keep: bool) -> float | None:
-    """Minor page faults per default toy step in a fresh child process, with glibc's default
-    malloc settings (keep=False) or config.keep_freed_memory's (keep=True; None where the C
-    library has no mallopt). A child, because the settings cannot be undone in this one."""
-    out = child_output(PAGE_FAULTS_CHILD, "keep" if keep else "default")
-    return None if out == "None" else float(out)
+def toy_step_page_faults(*keeps: bool) -> list[float | None]:
+    """Minor page faults per default toy step in a fresh child process for each of `keeps`,
+    with glibc's default malloc settings (False) or config.keep_freed_memory's (True; None
+    where the C library has no mallopt). Children, because the settings cannot be undone in
+    this process; they run at once (one thread each, and a count is not a timing), which
+    halves the wait: most of a child's time is importing torch."""
+    children = [start_child(PAGE_FAULTS_CHILD, "keep" if keep else "default") for keep in keeps]
+    return [None if out == "None" else float(out) for out in map(last_line, children)]
 
 
-def child_output(script: str, *args: str, env: dict | None = None) -> str:
-    """The last line that `python -c script args...` prints, run in a fresh process beside
-    this file (so that it imports this project)."""
-    return subprocess.run([sys.executable, "-c", script, *args], check=True, capture_output=True,
-                          text=True, env=env, cwd=os.path.dirname(os.path.abspath(__file__))
-                          ).stdout.splitlines()[-1].strip()
+def start_child(script: str, *args: str, env: dict | None = None) -> subprocess.Popen:
+    """`python -c script args...` started in a fresh process beside this file (so that it
+    imports this project), its output captured."""
+    return subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env,
+                            cwd=os.path.dirname(os.path.abspath(__file__)))
+
+
+def last_line(child: subprocess.Popen) -> str:
+    """The last line a child started by `start_child` printed, once it has ended; a
+    CalledProcessError (with its stderr) if it failed."""
+    out, err = child.communicate()
+    if child.returncode:
+        raise subprocess.CalledProcessError(child.returncode, child.args, out, err)
+    return out.splitlines()[-1].strip()
 
 
 # glibc (2.35 and newer) tunable that madvises malloc's blocks as transparent huge pages,
@@ -210,7 +222,7 @@ def paper_step_with_huge_pages() -> dict:
     """{"step_ms", "minor_page_faults_per_step"} of the paper's float32 step in a child started
     with GLIBC_TUNABLES=HUGE_PAGES_TUNABLE, on as many threads as this process uses."""
     env = {**os.environ, "GLIBC_TUNABLES": HUGE_PAGES_TUNABLE}
-    return json.loads(child_output(PAPER_STEP_CHILD, str(torch.get_num_threads()), env=env))
+    return json.loads(last_line(start_child(PAPER_STEP_CHILD, str(torch.get_num_threads()), env=env)))
 
 
 def step_flops(step) -> int:
@@ -374,17 +386,19 @@ def main(argv=None) -> int:
               f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s"
               + ("" if faults is None else f", {faults:.0f} page faults/step"), flush=True)
     results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
-    default, kept = toy_step_page_faults(keep=False), toy_step_page_faults(keep=True)
+    default, kept = toy_step_page_faults(False, True)
     results["toy_page_faults"] = {"glibc_default": default, "keep_freed_memory": kept}
     print(f"toy step in a fresh process: {default:.0f} minor page faults/step with glibc's "
           f"default malloc settings, " + ("no mallopt here" if kept is None else
                                           f"{kept:.0f} with config.keep_freed_memory"))
-    huge = paper_step_with_huge_pages()
-    huge["peak_fraction"] = results["paper"]["gflop_per_step"] / (huge["step_ms"] / 1000) / peak
-    results["paper_huge_pages"] = huge
-    print(f"paper step in a fresh process with GLIBC_TUNABLES={HUGE_PAGES_TUNABLE}: "
-          f"{huge['step_ms']:.1f} ms/step = {100 * huge['peak_fraction']:.1f}% of the peak, "
-          f"{huge['minor_page_faults_per_step']:.0f} page faults/step")
+    results["paper_huge_pages"] = None  # two more paper steps, in a child: not with --quick
+    if not args.quick:
+        huge = paper_step_with_huge_pages()
+        huge["peak_fraction"] = results["paper"]["gflop_per_step"] / (huge["step_ms"] / 1000) / peak
+        results["paper_huge_pages"] = huge
+        print(f"paper step in a fresh process with GLIBC_TUNABLES={HUGE_PAGES_TUNABLE}: "
+              f"{huge['step_ms']:.1f} ms/step = {100 * huge['peak_fraction']:.1f}% of the peak, "
+              f"{huge['minor_page_faults_per_step']:.0f} page faults/step")
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
     if args.profile:  # both precisions of the toy step; the paper's (seconds a step) without --quick

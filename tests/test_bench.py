@@ -36,9 +36,9 @@ def test_quick_bench_writes_every_entry(tmp_path):
     assert r["batched_vs_loop"] > 0
     assert r["toy_page_faults"]["glibc_default"] >= 0
     assert r["paper"]["minor_page_faults_per_step"] >= 0  # of the one timed step
-    huge = r["paper_huge_pages"]  # the paper step in a child with glibc's huge pages
-    assert huge["step_ms"] > 0 and 0 < huge["peak_fraction"] < 1
-    assert huge["minor_page_faults_per_step"] >= 0
+    assert r["paper_huge_pages"] is None  # slow (two paper steps in a child): not with --quick
+    huge = bench.paper_step_with_huge_pages()  # what the full run adds: the paper step with huge pages
+    assert huge["step_ms"] > 0 and huge["minor_page_faults_per_step"] >= 0
     if huge_pages_can_be_asked_for() and r["paper"]["minor_page_faults_per_step"] > 100_000:
         # 2 MB pages instead of 4 KB: far fewer faults (1.6 million -> 11 thousand here)
         assert huge["minor_page_faults_per_step"] < r["paper"]["minor_page_faults_per_step"] / 10
@@ -89,10 +89,9 @@ def test_high_water_mark_of_a_live_and_a_gone_process():
 def test_keeping_freed_memory_stops_the_toy_steps_page_faults():
     """Each child process starts with glibc's own malloc settings; the toy step's activations
     (1-13 MB) then fault in as fresh pages every step, unless config.keep_freed_memory ran."""
-    with_keep = bench.toy_step_page_faults(keep=True)
+    with_keep, without = bench.toy_step_page_faults(True, False)
     if with_keep is None:
         pytest.skip("no glibc mallopt here: nothing to keep")
-    without = bench.toy_step_page_faults(keep=False)
     if without < 1000:
         pytest.skip(f"this malloc did not fault much without the setting ({without:.0f}/step)")
     assert with_keep < without / 5, (with_keep, without)
