@@ -46,7 +46,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from branches import DEFORMER_SLOPE, DAENet
 from config import PAPER_SETTINGS, TrainConfig, fast_cpu_settings
 from losses import total_loss
-from trainer import step_precision
+from trainer import new_optimizer, step_precision
 
 PEAK_MATRIX = 2048  # side of the square matmul that measures the peak (large enough to saturate)
 TARGET_MIOU = 0.90  # the quality clock: seconds until the default run's test mIoU reaches this
@@ -99,7 +99,7 @@ def loop_forward(model: DAENet, voxels, points):
 
 
 def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    optimizer = new_optimizer(model, cfg.lr)  # as trainer.Trainer makes it
     voxels, points, values = batch
     def step():
         with step_precision(cfg):  # as trainer.Trainer runs its forward pass

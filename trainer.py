@@ -144,6 +144,15 @@ def keep_era(iou: float, kept_iou: float | None, tolerance: float) -> bool:
 
 
 # ----------------------------------------------------------------------------- training
+def new_optimizer(model: DAENet, lr: float) -> torch.optim.Adam:
+    """Adam (Section 3.4) over every weight of the model. `foreach=True` updates all of the
+    model's 25 weight tensors with one call per arithmetic step instead of one per tensor:
+    the same arithmetic, so the same weights to the bit, in 4.2-5.1 ms a step instead of
+    6.0-6.5 on session 11's CPU (README, "Speed and memory"); PyTorch picks it by itself
+    only for GPU tensors."""
+    return torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
+
+
 def era_learning_rate(step_in_era: int, era_length: int, lr: float, floor: float) -> float:
     """The learning rate of step k (0-based) of an era of M steps, on a half cosine from lr
     at k = 0 to floor * lr at k = M - 1 (TrainConfig.era_lr_floor; floor 1 = constant lr).
@@ -251,7 +260,7 @@ class Trainer:
         for i in revived:
             model.revive(i)
             self.ages[i] = 0
-        optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)  # a fresh Adam per era (release)
+        optimizer = new_optimizer(model, cfg.lr)  # a fresh Adam per era (release)
         sums: dict[str, float] = {}  # per term of Eq. 6 (and the affine term when A_i exists)
         for k in range(cfg.iters_per_era):
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written

@@ -372,3 +372,24 @@ def test_a_fine_run_resumes_on_the_fine_grid(tmp_path, capsys):
     iou = again.kept_iou
     again.era_tensors()  # the kept IoU is of the fine grid's points already: not measured again
     assert again.kept_iou == iou
+
+
+def test_the_eras_adam_updates_the_weights_as_a_plain_adam_does():
+    """trainer.new_optimizer (Adam with foreach=True, faster on the CPU) against
+    torch.optim.Adam's default per-tensor loop: the same weights to the bit after 5 steps."""
+    from branches import DAENet
+    weights = []
+    for make in (lambda m: trainer.new_optimizer(m, 1e-3), lambda m: torch.optim.Adam(m.parameters(), lr=1e-3)):
+        torch.manual_seed(0)
+        model = DAENet(n_branches=3, resolution=16, encoder_width=2, hidden=8)
+        optimizer = make(model)
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(5):
+            voxels = (torch.rand(2, 16, 16, 16, generator=gen) > 0.7).float()
+            out = model(voxels, torch.rand(2, 32, 3, generator=gen) - 0.5)
+            optimizer.zero_grad(set_to_none=True)
+            out.o_sum.square().mean().backward()
+            optimizer.step()
+        weights.append([p.detach().clone() for p in model.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*weights))
+    assert trainer.new_optimizer(model, 1e-3).defaults["foreach"] is True
