@@ -189,7 +189,7 @@ def _exhaustive_search(used_counts: np.ndarray) -> np.ndarray:
     part j the union of A's and B's branches labelled j. The two halves' bits never
     overlap, so part j's subset table read as a 2-D array [B's bits, A's bits] gives the
     IoU of every candidate of a chunk of a's with two gathers, a column and a row one
-    (1.6x faster than indexing the table with every candidate's union bitmask).
+    (about 1.5x faster than indexing the table with every candidate's union bitmask).
     Ties keep the first candidate in enumeration order.
     """
     n_used, n_parts = used_counts.shape[1:]

@@ -37,10 +37,12 @@ def cell_centres(indices, R):
 def max_pool_grid(grid, factor):
     """(R, R, R) -> (R/f, R/f, R/f): a coarse cell is occupied if any fine cell in it is."""
     R = grid.shape[0]
+    if R % factor:
+        raise ValueError(f"a {R}^3 grid cannot be pooled by {factor}")
     if factor == 1:
         return grid.copy()
     # One axis at a time, as the elementwise maximum of its `factor` strided slices: the
-    # same cells as a max over a (n, f, n, f, n, f) view, about 30 times faster in numpy.
+    # same cells as a max over a (n, f, n, f, n, f) view, 12-30 times faster in numpy.
     for axis in range(3):
         take = [slice(None)] * 3
         slices = []

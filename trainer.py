@@ -146,10 +146,10 @@ def keep_era(iou: float, kept_iou: float | None, tolerance: float) -> bool:
 # ----------------------------------------------------------------------------- training
 def new_optimizer(model: DAENet, lr: float) -> torch.optim.Adam:
     """Adam (Section 3.4) over every weight of the model. `foreach=True` updates all of the
-    model's 25 weight tensors with one call per arithmetic step instead of one per tensor:
-    the same arithmetic, so the same weights to the bit, in 4.2-5.1 ms a step instead of
-    6.0-6.5 on session 11's CPU (README, "Speed and memory"); PyTorch picks it by itself
-    only for GPU tensors."""
+    model's weight tensors (25 in the default model) with one call per arithmetic step
+    instead of one per tensor: the same arithmetic, so the same weights to the bit, in
+    4.2-5.1 ms a step instead of 6.0-6.5 on sessions 11-12's CPU (README, "Speed and
+    memory"); PyTorch picks it by itself only for GPU tensors."""
     return torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
 
 

@@ -352,6 +352,8 @@ def test_max_pooling_is_the_max_over_each_coarse_cell(dtype):
         expected = grid.reshape(n, f, n, f, n, f).max(axis=(1, 3, 5))  # the definition
         pooled = max_pool_grid(grid, f)
         assert pooled.dtype == grid.dtype and np.array_equal(pooled, expected)
+    with pytest.raises(ValueError, match="cannot be pooled"):
+        max_pool_grid(np.zeros((6, 6, 6), dtype=dtype), 4)
 
 
 def test_dilation_sets_every_cell_with_a_set_cell_in_its_3x3x3_block():
