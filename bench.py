@@ -218,11 +218,15 @@ print(json.dumps({"step_ms": 1000 * (time.perf_counter() - t0),
 """
 
 
-def paper_step_with_huge_pages() -> dict:
-    """{"step_ms", "minor_page_faults_per_step"} of the paper's float32 step in a child started
-    with GLIBC_TUNABLES=HUGE_PAGES_TUNABLE, on as many threads as this process uses."""
+def paper_step_with_huge_pages(gflop_per_step: float, peak: float) -> dict:
+    """{"step_ms", "minor_page_faults_per_step", "peak_fraction"} of the paper's float32 step
+    (gflop_per_step of work, as counted in this process) in a child started with
+    GLIBC_TUNABLES=HUGE_PAGES_TUNABLE, on as many threads as this process uses; the
+    fraction is of `peak` (GFLOP/s)."""
     env = {**os.environ, "GLIBC_TUNABLES": HUGE_PAGES_TUNABLE}
-    return json.loads(last_line(start_child(PAPER_STEP_CHILD, str(torch.get_num_threads()), env=env)))
+    huge = json.loads(last_line(start_child(PAPER_STEP_CHILD, str(torch.get_num_threads()), env=env)))
+    huge["peak_fraction"] = gflop_per_step / (huge["step_ms"] / 1000) / peak
+    return huge
 
 
 def step_flops(step) -> int:
@@ -393,9 +397,8 @@ def main(argv=None) -> int:
                                           f"{kept:.0f} with config.keep_freed_memory"))
     results["paper_huge_pages"] = None  # two more paper steps, in a child: not with --quick
     if not args.quick:
-        huge = paper_step_with_huge_pages()
-        huge["peak_fraction"] = results["paper"]["gflop_per_step"] / (huge["step_ms"] / 1000) / peak
-        results["paper_huge_pages"] = huge
+        results["paper_huge_pages"] = huge = paper_step_with_huge_pages(
+            results["paper"]["gflop_per_step"], peak)
         print(f"paper step in a fresh process with GLIBC_TUNABLES={HUGE_PAGES_TUNABLE}: "
               f"{huge['step_ms']:.1f} ms/step = {100 * huge['peak_fraction']:.1f}% of the peak, "
               f"{huge['minor_page_faults_per_step']:.0f} page faults/step")

@@ -37,10 +37,10 @@ def test_quick_bench_writes_every_entry(tmp_path):
     assert r["toy_page_faults"]["glibc_default"] >= 0
     assert r["paper"]["minor_page_faults_per_step"] >= 0  # of the one timed step
     assert r["paper_huge_pages"] is None  # slow (two paper steps in a child): not with --quick
-    huge = bench.paper_step_with_huge_pages()  # what the full run adds: the paper step with huge pages
-    assert huge["step_ms"] > 0 and huge["minor_page_faults_per_step"] >= 0
-    fraction = r["paper"]["gflop_per_step"] / (huge["step_ms"] / 1000) / r["matmul_peak_gflops"]
-    assert 0 < fraction < 1  # as the full run reports it (its paper_huge_pages.peak_fraction)
+    # what the full run adds: the paper step with huge pages
+    huge = bench.paper_step_with_huge_pages(r["paper"]["gflop_per_step"], r["matmul_peak_gflops"])
+    assert huge["step_ms"] > 0 and 0 < huge["peak_fraction"] < 1
+    assert huge["minor_page_faults_per_step"] >= 0
     if huge_pages_can_be_asked_for() and r["paper"]["minor_page_faults_per_step"] > 100_000:
         # 2 MB pages instead of 4 KB: far fewer faults (1.6 million -> 11 thousand here)
         assert huge["minor_page_faults_per_step"] < r["paper"]["minor_page_faults_per_step"] / 10
