@@ -155,6 +155,12 @@ class TrainConfig:
     template_latent: bool = False  # G_i(p_hat, Z_i) instead of a shared template G_i(p_hat)
     # --- loss (Eq. 6) ---
     gamma: float = 0.002  # weight of L_sparse; paper: chosen per category from 0.02/0.01/0.002/0.001
+    # Not in the paper (one gamma throughout): from era `late_gamma_from_era` on (1-based;
+    # 0 = never) L_sparse is weighted by `late_gamma` instead, so that the last eras push
+    # the existence P_i of parts a shape lacks further down once the parts have formed
+    # (era_gamma; README, "What was tried").
+    late_gamma_from_era: int = 0
+    late_gamma: float = 0.01  # the late eras' gamma; 5x the default gamma
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
     sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
     beta: float = BETA  # weight of L_deform; paper: 100
@@ -224,16 +230,21 @@ class TrainConfig:
         """Whether era `era` (0-based) trains on the `fine_resolution` grid (`fine_from_era`)."""
         return self.fine_from_era > 0 and era + 1 >= self.fine_from_era
 
+    def era_gamma(self, era: int) -> float:
+        """The weight of L_sparse in era `era` (0-based): `late_gamma` from `late_gamma_from_era` on."""
+        late = self.late_gamma_from_era > 0 and era + 1 >= self.late_gamma_from_era
+        return self.late_gamma if late else self.gamma
+
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
                     "iters_per_era", "eras", "batch_size", "iou_points_per_shape"]
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era"]:
+        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "late_gamma_from_era"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
-        for name in ["gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
+        for name in ["gamma", "late_gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
             value = getattr(self, name)
             if not 0 <= value < math.inf:  # `not` so that nan is refused too
                 raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")

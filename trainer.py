@@ -261,6 +261,7 @@ class Trainer:
             model.revive(i)
             self.ages[i] = 0
         optimizer = new_optimizer(model, cfg.lr)  # a fresh Adam per era (release)
+        gamma = cfg.era_gamma(self.era)  # cfg.gamma, or cfg.late_gamma in the late eras
         sums: dict[str, float] = {}  # per term of Eq. 6 (and the affine term when A_i exists)
         for k in range(cfg.iters_per_era):
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
@@ -271,7 +272,7 @@ class Trainer:
                 out = model(V, p)
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0
             loss, terms = total_loss(
-                out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=cfg.gamma,
+                out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=gamma,
                 alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp,
                 deform_weight=out.template_occupancy if cfg.mask_offsets else None,
                 regulariser_scale=scale, sum_weight=cfg.sum_weight,
@@ -306,6 +307,7 @@ class Trainer:
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
                   "kept_iou": self.kept_iou, "decision": "keep" if kept else "revert",
                   "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
+                  "gamma": gamma,
                   "revived": revived, "dead": dead, "ages": list(self.ages),
                   "existence_rate": [round(r, 4) for r in rate.tolist()],
                   "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
@@ -322,7 +324,7 @@ class Trainer:
     def _not_finite_message(self, k: int, loss_value: float, terms: dict) -> str:
         """Which era, step and term of Eq. 6 went NaN or inf."""
         bad = {name: v for name, v in terms.items() if not math.isfinite(v)}
-        weights = f"gamma {self.cfg.gamma}, beta {self.cfg.beta}"
+        weights = f"gamma {self.cfg.era_gamma(self.era)}, beta {self.cfg.beta}"
         culprit = f"the term(s) {bad}" if bad else f"the weighted sum ({weights}) of {terms}"
         return (f"era {self.era + 1}, step {k + 1} of {self.cfg.iters_per_era}: the loss is "
                 f"{loss_value}, from {culprit}; {self._kept_note()}")
@@ -365,6 +367,7 @@ class Trainer:
                   f"sum {L['recon_sum']:.4f} max {L['recon_max']:.4f} deform {L['deform']:.5f} "
                   f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']}"
                   + (f" ({r['sample_resolution']}^3 points)" if cfg.fine_from_era else "")
+                  + (f" (gamma {r['gamma']})" if cfg.late_gamma_from_era else "")
                   + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
                   + f" | alive "
                   f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "

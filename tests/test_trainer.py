@@ -247,6 +247,9 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     (["--fine-from-era", "2", "--fine-resolution", "16"], "--fine-resolution must be finer than --sample-resolution 16"),
     (["--fine-resolution", "48"], "--fine-resolution must be 16, 32 or 64"),
     (["--fine-from-era", "-1"], "--fine-from-era must be >= 0"),
+    (["--late-gamma-from-era", "-1"], "--late-gamma-from-era must be >= 0"),
+    (["--late-gamma", "-0.01"], "--late-gamma must be a finite number >= 0"),
+    (["--late-gamma", "nan"], "--late-gamma must be a finite number >= 0"),
 ])
 def test_bad_options_exit_with_status_2(capsys, args, message):
     with pytest.raises(SystemExit) as e:
@@ -372,6 +375,31 @@ def test_a_fine_run_resumes_on_the_fine_grid(tmp_path, capsys):
     iou = again.kept_iou
     again.era_tensors()  # the kept IoU is of the fine grid's points already: not measured again
     assert again.kept_iou == iou
+
+
+def test_late_gamma_takes_over_from_its_era_on():
+    cfg = TrainConfig(gamma=0.002, late_gamma=0.01, late_gamma_from_era=3)
+    assert [cfg.era_gamma(e) for e in range(4)] == [0.002, 0.002, 0.01, 0.01]  # eras 1-2, then 3-4
+    assert [TrainConfig(gamma=0.002).era_gamma(e) for e in range(4)] == [0.002] * 4  # 0 = never
+
+
+def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
+    """The same run with and without a late gamma: era 1 bit-identical, era 2 not (its
+    L_sparse weighs 1000x more), and each era's history says which gamma it trained with."""
+    runs = []
+    for name, late in [("plain", 0), ("late", 2)]:
+        t = tiny_trainer(tmp_path / name, tiny_data, seed=0, late_gamma=2.0, late_gamma_from_era=late)
+        t.run_era()
+        first = {k: v.clone() for k, v in t.model.state_dict().items()}
+        t.run_era()
+        runs.append((t, first))
+    (plain, plain_first), (late, late_first) = runs
+    assert all(torch.equal(plain_first[k], late_first[k]) for k in plain_first)
+    assert plain.history[0]["losses"] == late.history[0]["losses"]
+    assert plain.history[1]["losses"]["loss"] != late.history[1]["losses"]["loss"]
+    assert not all(torch.equal(v, late.model.state_dict()[k]) for k, v in plain.model.state_dict().items())
+    assert [r["gamma"] for r in plain.history] == [0.002, 0.002]
+    assert [r["gamma"] for r in late.history] == [0.002, 2.0]
 
 
 def test_the_eras_adam_updates_the_weights_as_a_plain_adam_does():
