@@ -133,6 +133,11 @@ def run_all(jobs: list, out_root: str, extra: list[str], parallel: int) -> list:
     return [read_one(job, out_root) for job in jobs]
 
 
+def heading(protocol: str, n_seeds: int) -> str:
+    """The line above the results table: which test shapes, and how many seeds."""
+    return f"{protocol} test shapes; {n_seeds} seed{'' if n_seeds == 1 else 's'} per category"
+
+
 def baseline_of(category: str, extra: list[str]) -> float:
     """The spatial baseline on the runs' own shapes (their `--n-train`, `--n-test`, data seed),
     with as many centroids as they have branches."""
@@ -206,7 +211,7 @@ def main(argv=None) -> int:
         return 1
     baselines = {c: baseline_of(c, extra) for c in args.categories}
     text = table(runs, baselines)
-    print(f"\n{runs[0]['protocol']} test shapes; {len(args.seeds)} seeds per category\n{text}")
+    print(f"\n{heading(runs[0]['protocol'], len(args.seeds))}\n{text}")
     if args.at_eras:
         print(f"\ntest mIoU after era K (the kept weights then; per seed in brackets)\n"
               f"{table_at_eras(runs, args.at_eras)}")

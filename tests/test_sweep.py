@@ -82,3 +82,8 @@ def test_the_baseline_is_scored_on_the_runs_own_shapes_and_branch_count():
     assert sweep.baseline_of("table", extra) == expected
     # and not on the default-sized sets with the default N (a different score here)
     assert sweep.baseline_of("table", ["--n-train", "6", "--n-test", "3"]) != expected
+
+
+def test_the_heading_counts_seeds_in_good_english():
+    assert sweep.heading("held-out", 1) == "held-out test shapes; 1 seed per category"
+    assert sweep.heading("transductive", 3) == "transductive test shapes; 3 seeds per category"
