@@ -158,7 +158,8 @@ class TrainConfig:
     # Not in the paper (one gamma throughout): from era `late_gamma_from_era` on (1-based;
     # 0 = never) L_sparse is weighted by `late_gamma` instead, so that the last eras push
     # the existence P_i of parts a shape lacks further down once the parts have formed
-    # (era_gamma; README, "What was tried").
+    # (era_gamma). From era 9 in float32, 3 seeds each: chairs +0.024, tables -0.007,
+    # lamps -0.016 (README, "What was tried", session 13), so it is off.
     late_gamma_from_era: int = 0
     late_gamma: float = 0.01  # the late eras' gamma; 5x the default gamma
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
