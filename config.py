@@ -93,6 +93,11 @@ def option(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def from_era_on(start: int, era: int) -> bool:
+    """Whether era `era` (0-based) is era `start` (1-based, as the options count; 0 = never) or later."""
+    return start > 0 and era + 1 >= start
+
+
 @dataclass
 class TrainConfig:
     """Defaults are the toy CPU run's; the paper's settings are given beside each field."""
@@ -229,12 +234,11 @@ class TrainConfig:
 
     def is_fine_era(self, era: int) -> bool:
         """Whether era `era` (0-based) trains on the `fine_resolution` grid (`fine_from_era`)."""
-        return self.fine_from_era > 0 and era + 1 >= self.fine_from_era
+        return from_era_on(self.fine_from_era, era)
 
     def era_gamma(self, era: int) -> float:
         """The weight of L_sparse in era `era` (0-based): `late_gamma` from `late_gamma_from_era` on."""
-        late = self.late_gamma_from_era > 0 and era + 1 >= self.late_gamma_from_era
-        return self.late_gamma if late else self.gamma
+        return self.late_gamma if from_era_on(self.late_gamma_from_era, era) else self.gamma
 
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
