@@ -21,7 +21,10 @@ Measures, in one run, and prints a table (and `--json FILE`):
 - with `--profile`, where the toy step's time goes (and, without `--quick`, the paper
   step's): `torch.profiler`'s self time per
   operator, summed into kinds (matmuls and convolutions, which do the counted work, against
-  the activations, forward and backward, copies and the rest, which only move memory).
+  the activations, forward and backward, copies and the rest, which only move memory), and
+  the default step's roofline (`roofline`; the paper step's too without `--quick`): its
+  arithmetic at the peak, its memory traffic at a large copy's bandwidth, and the time of its
+  matmuls alone, i.e. the fraction of the peak it would reach if every other operator were free.
 
     python bench.py [--quick] [--profile] [--json FILE]
 """
@@ -41,6 +44,8 @@ from dataclasses import replace
 import torch
 from torch.nn import functional as F
 from torch.profiler import ProfilerActivity, profile
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
 from torch.utils.flop_counter import FlopCounterMode
 
 from branches import DEFORMER_SLOPE, DAENet
@@ -304,6 +309,67 @@ def print_profile(name: str, p: dict) -> None:
         print(f"  {op:32s} {ms:7.2f} ms  {100 * ms / total:4.1f}%  ({op_kind(op)})")
 
 
+# ----------------------------------------------------------------------------- the roofline
+# A step can be no faster than its arithmetic at the matmul peak, nor than its memory traffic
+# at the memory's bandwidth. Traffic: what each operator reads and writes, counted as if every
+# tensor came from memory once per operator (views move nothing; an in-place operator's
+# tensor counts once), against a large copy's bandwidth (COPY_BYTES read and written).
+COPY_BYTES = 256 * 2**20  # 256 MB: far larger than any cache, as the step's activations together are
+
+
+class OpTally(TorchDispatchMode):
+    """Per aten operator called inside it: wall seconds (timed around the call alone, so
+    Python's own overhead is left out) and bytes of its tensors (`add_up_bytes`)."""
+
+    def __init__(self):
+        super().__init__()
+        self.seconds: dict[str, float] = {}
+        self.bytes: dict[str, int] = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        t0 = time.perf_counter()
+        out = func(*args, **(kwargs or {}))
+        name, seconds = func._schema.name, time.perf_counter() - t0  # e.g. "aten::bmm"
+        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
+        view = not func._schema.is_mutable and any(r.alias_info for r in func._schema.returns)
+        if not view:
+            tensors = {id(t): t for t in tree_flatten((args, kwargs, out))[0] if isinstance(t, torch.Tensor)}
+            self.bytes[name] = self.bytes.get(name, 0) + sum(
+                t.numel() * t.element_size() for t in tensors.values())
+        return out
+
+
+def copy_bandwidth_gbs(repeats: int = 5) -> float:
+    """GB/s that a large tensor copy reads plus writes."""
+    a = torch.ones(COPY_BYTES // 4)
+    b = torch.empty_like(a)
+    return 2 * COPY_BYTES / best_seconds(lambda: b.copy_(a), repeats) / 1e9
+
+
+def roofline(cfg: TrainConfig, peak: float, bandwidth: float, steps: int = 3) -> dict:
+    """The step's two floors and its matmuls' own time, per step (after one untimed step):
+    arithmetic at `peak` GFLOP/s, traffic at `bandwidth` GB/s, and the time spent inside the
+    matmuls and convolutions (MATMUL_OPS), with the fraction of the peak the step would
+    reach if every other operator took no time."""
+    step = build_step(cfg)[2]
+    flops = step_flops(step)  # also the untimed step
+    with OpTally() as tally:
+        for _ in range(steps):
+            step()
+    matmul_s = sum(s for name, s in tally.seconds.items() if op_kind(name) == "matmul") / steps
+    traffic = sum(tally.bytes.values()) / steps
+    return {"gflop_per_step": flops / 1e9, "mb_per_step": traffic / 1e6,
+            "arithmetic_ms": flops / peak / 1e6, "traffic_ms": traffic / bandwidth / 1e6,
+            "matmul_ms": 1000 * matmul_s, "matmul_only_peak_fraction": flops / matmul_s / 1e9 / peak}
+
+
+def print_roofline(name: str, r: dict, peak: float, bandwidth: float) -> None:
+    print(f"roofline of {name}: {r['gflop_per_step']:.2f} GFLOP and {r['mb_per_step']:.0f} MB a step, "
+          f"{r['arithmetic_ms']:.1f} ms at the {peak:.1f} GFLOP/s peak and {r['traffic_ms']:.1f} ms at "
+          f"{bandwidth:.1f} GB/s; its matmuls alone take {r['matmul_ms']:.1f} ms: "
+          f"{100 * r['matmul_only_peak_fraction']:.1f}% of the peak if all else took no time")
+
+
 # How often the default run's /proc/<pid>/status is read for its memory high-water mark.
 RSS_POLL_SECONDS = 0.5
 
@@ -411,6 +477,11 @@ def main(argv=None) -> int:
         if not args.quick:
             results["paper_profile"] = p = profile_step(paper, steps=1, warmup=1)
             print_profile("paper", p)
+        results["copy_bandwidth_gbs"] = bandwidth = copy_bandwidth_gbs()
+        for name, cfg in runs[:1] + ([] if args.quick else runs[2:3]):  # default precisions
+            top = peak_bf16 if cfg.bf16 else peak
+            results[f"{name}_roofline"] = r = roofline(cfg, top, bandwidth, steps=1 if name == "paper" else 3)
+            print_roofline(name, r, top, bandwidth)
     results.update({"peak_rss_mb": None, "time_to_miou_090_s": None})
     if not args.quick:
         with tempfile.TemporaryDirectory() as tmp:
