@@ -315,11 +315,13 @@ def print_profile(name: str, p: dict) -> None:
 # tensor came from memory once per operator (views move nothing; an in-place operator's
 # tensor counts once), against a large copy's bandwidth (COPY_BYTES read and written).
 COPY_BYTES = 256 * 2**20  # 256 MB: far larger than any cache, as the step's activations together are
+ROOFLINE_STEPS = 3  # steps tallied per configuration (1 for the paper's, of seconds each)
 
 
 class OpTally(TorchDispatchMode):
-    """Per aten operator called inside it: wall seconds (timed around the call alone, so
-    Python's own overhead is left out) and bytes of its tensors (`add_up_bytes`)."""
+    """Per aten operator called inside it (the dispatch hook FlopCounterMode is built on):
+    wall seconds, timed around the operator's call alone, and the bytes of the distinct
+    tensors it reads and writes, views left out."""
 
     def __init__(self):
         super().__init__()
@@ -346,7 +348,7 @@ def copy_bandwidth_gbs(repeats: int = 5) -> float:
     return 2 * COPY_BYTES / best_seconds(lambda: b.copy_(a), repeats) / 1e9
 
 
-def roofline(cfg: TrainConfig, peak: float, bandwidth: float, steps: int = 3) -> dict:
+def roofline(cfg: TrainConfig, peak: float, bandwidth: float, steps: int = ROOFLINE_STEPS) -> dict:
     """The step's two floors and its matmuls' own time, per step (after one untimed step):
     arithmetic at `peak` GFLOP/s, traffic at `bandwidth` GB/s, and the time spent inside the
     matmuls and convolutions (MATMUL_OPS), with the fraction of the peak the step would
@@ -480,7 +482,8 @@ def main(argv=None) -> int:
         results["copy_bandwidth_gbs"] = bandwidth = copy_bandwidth_gbs()
         for name, cfg in runs[:1] + ([] if args.quick else runs[2:3]):  # default precisions
             top = peak_bf16 if cfg.bf16 else peak
-            results[f"{name}_roofline"] = r = roofline(cfg, top, bandwidth, steps=1 if name == "paper" else 3)
+            steps = 1 if name == "paper" else ROOFLINE_STEPS
+            results[f"{name}_roofline"] = r = roofline(cfg, top, bandwidth, steps=steps)
             print_roofline(name, r, top, bandwidth)
     results.update({"peak_rss_mb": None, "time_to_miou_090_s": None})
     if not args.quick:
