@@ -23,8 +23,8 @@ Measures, in one run, and prints a table (and `--json FILE`):
   operator, summed into kinds (matmuls and convolutions, which do the counted work, against
   the activations, forward and backward, copies and the rest, which only move memory), and
   the default step's roofline (`roofline`; the paper step's too without `--quick`): its
-  arithmetic at the peak, its memory traffic at a large copy's bandwidth, and the time of its
-  matmuls alone, i.e. the fraction of the peak it would reach if every other operator were free.
+  arithmetic at the peak, its memory traffic at a large copy's bandwidth, and its profile's
+  time in matmuls, i.e. the fraction of the peak it would reach if every other operator were free.
 
     python bench.py [--quick] [--profile] [--json FILE]
 """
@@ -315,26 +315,21 @@ def print_profile(name: str, p: dict) -> None:
 # tensor came from memory once per operator (views move nothing; an in-place operator's
 # tensor counts once), against a large copy's bandwidth (COPY_BYTES read and written).
 COPY_BYTES = 256 * 2**20  # 256 MB: far larger than any cache, as the step's activations together are
-ROOFLINE_STEPS = 3  # steps tallied per configuration (1 for the paper's, of seconds each)
 
 
-class OpTally(TorchDispatchMode):
-    """Per aten operator called inside it (the dispatch hook FlopCounterMode is built on):
-    wall seconds, timed around the operator's call alone, and the bytes of the distinct
-    tensors it reads and writes, views left out."""
+class ByteTally(TorchDispatchMode):
+    """Bytes per aten operator called inside it (the dispatch hook FlopCounterMode is built
+    on): the distinct tensors it reads and writes, views left out."""
 
     def __init__(self):
         super().__init__()
-        self.seconds: dict[str, float] = {}
         self.bytes: dict[str, int] = {}
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        t0 = time.perf_counter()
         out = func(*args, **(kwargs or {}))
-        name, seconds = func._schema.name, time.perf_counter() - t0  # e.g. "aten::bmm"
-        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
         view = not func._schema.is_mutable and any(r.alias_info for r in func._schema.returns)
         if not view:
+            name = func._schema.name  # e.g. "aten::bmm"
             tensors = {id(t): t for t in tree_flatten((args, kwargs, out))[0] if isinstance(t, torch.Tensor)}
             self.bytes[name] = self.bytes.get(name, 0) + sum(
                 t.numel() * t.element_size() for t in tensors.values())
@@ -348,21 +343,19 @@ def copy_bandwidth_gbs(repeats: int = 5) -> float:
     return 2 * COPY_BYTES / best_seconds(lambda: b.copy_(a), repeats) / 1e9
 
 
-def roofline(cfg: TrainConfig, peak: float, bandwidth: float, steps: int = ROOFLINE_STEPS) -> dict:
-    """The step's two floors and its matmuls' own time, per step (after one untimed step):
-    arithmetic at `peak` GFLOP/s, traffic at `bandwidth` GB/s, and the time spent inside the
-    matmuls and convolutions (MATMUL_OPS), with the fraction of the peak the step would
-    reach if every other operator took no time."""
+def roofline(cfg: TrainConfig, profile: dict, peak: float, bandwidth: float) -> dict:
+    """The step's two floors, per step: its arithmetic at `peak` GFLOP/s and its traffic at
+    `bandwidth` GB/s (one step tallied, after the counted one); and, from its `profile`
+    (`profile_step`), the time of its matmuls and convolutions (MATMUL_OPS) with the fraction
+    of the peak the step would reach if every other operator took no time."""
     step = build_step(cfg)[2]
-    flops = step_flops(step)  # also the untimed step
-    with OpTally() as tally:
-        for _ in range(steps):
-            step()
-    matmul_s = sum(s for name, s in tally.seconds.items() if op_kind(name) == "matmul") / steps
-    traffic = sum(tally.bytes.values()) / steps
+    flops = step_flops(step)  # also the untallied first step
+    with ByteTally() as tally:
+        step()
+    traffic, matmul_ms = sum(tally.bytes.values()), profile["kinds"]["matmul"]
     return {"gflop_per_step": flops / 1e9, "mb_per_step": traffic / 1e6,
             "arithmetic_ms": flops / peak / 1e6, "traffic_ms": traffic / bandwidth / 1e6,
-            "matmul_ms": 1000 * matmul_s, "matmul_only_peak_fraction": flops / matmul_s / 1e9 / peak}
+            "matmul_ms": matmul_ms, "matmul_only_peak_fraction": flops / matmul_ms / 1e6 / peak}
 
 
 def print_roofline(name: str, r: dict, peak: float, bandwidth: float) -> None:
@@ -482,8 +475,7 @@ def main(argv=None) -> int:
         results["copy_bandwidth_gbs"] = bandwidth = copy_bandwidth_gbs()
         for name, cfg in runs[:1] + ([] if args.quick else runs[2:3]):  # default precisions
             top = peak_bf16 if cfg.bf16 else peak
-            steps = 1 if name == "paper" else ROOFLINE_STEPS
-            results[f"{name}_roofline"] = r = roofline(cfg, top, bandwidth, steps=steps)
+            results[f"{name}_roofline"] = r = roofline(cfg, results[f"{name}_profile"], top, bandwidth)
             print_roofline(name, r, top, bandwidth)
     results.update({"peak_rss_mb": None, "time_to_miou_090_s": None})
     if not args.quick:

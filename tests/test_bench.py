@@ -67,27 +67,26 @@ def test_profile_kinds_add_up_to_the_step():
     assert bench.op_kind("aten::add") == "other"
 
 
-def test_op_tally_counts_the_bytes_of_each_operator_by_hand():
+def test_byte_tally_counts_the_bytes_of_each_operator_by_hand():
     """(4 x 8) @ (8 x 2) reads 32 + 16 floats and writes 8: 56 floats, 224 bytes; a transpose
     is a view and moves nothing; an in-place ReLU's tensor (4 x 2) counts once, 32 bytes."""
     import torch
     a, b = torch.randn(4, 8), torch.randn(8, 2)
-    with bench.OpTally() as tally:
+    with bench.ByteTally() as tally:
         c = torch.mm(a, b).t()
         torch.relu_(c)
     assert tally.bytes == {"aten::mm": 224, "aten::relu_": 32}
-    assert set(tally.seconds) == {"aten::mm", "aten::t", "aten::relu_"}
-    assert all(s >= 0 for s in tally.seconds.values())
 
 
 def test_roofline_of_a_tiny_step_is_its_flop_count_over_the_given_peak():
     cfg = TrainConfig(branches=2, hidden=8, encoder_width=2, batch_size=2, points_per_shape=16,
                       bf16=False)
-    r = bench.roofline(cfg, peak=1.0, bandwidth=2.0, steps=1)  # 1 GFLOP/s and 2 GB/s
+    profile = {"kinds": {"matmul": 4.0, "other": 1.0}}  # ms per step
+    r = bench.roofline(cfg, profile, peak=1.0, bandwidth=2.0)  # 1 GFLOP/s and 2 GB/s
     assert r["arithmetic_ms"] == pytest.approx(1000 * r["gflop_per_step"])
     assert r["traffic_ms"] == pytest.approx(1000 * r["mb_per_step"] / 1000 / 2)
-    assert r["matmul_ms"] > 0
-    assert r["matmul_only_peak_fraction"] == pytest.approx(r["gflop_per_step"] / (r["matmul_ms"] / 1000))
+    assert r["mb_per_step"] > 0 and r["matmul_ms"] == 4.0
+    assert r["matmul_only_peak_fraction"] == pytest.approx(r["gflop_per_step"] / 0.004)
 
 
 def test_flop_count_of_a_known_step_matches_hand_count():
