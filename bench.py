@@ -343,19 +343,21 @@ def copy_bandwidth_gbs(repeats: int = 5) -> float:
     return 2 * COPY_BYTES / best_seconds(lambda: b.copy_(a), repeats) / 1e9
 
 
-def roofline(cfg: TrainConfig, profile: dict, peak: float, bandwidth: float) -> dict:
-    """The step's two floors, per step: its arithmetic at `peak` GFLOP/s and its traffic at
-    `bandwidth` GB/s (one step tallied, after the counted one); and, from its `profile`
-    (`profile_step`), the time of its matmuls and convolutions (MATMUL_OPS) with the fraction
-    of the peak the step would reach if every other operator took no time."""
+def roofline(cfg: TrainConfig, gflop_per_step: float, profile: dict, peak: float,
+             bandwidth: float) -> dict:
+    """The step's two floors, per step: its arithmetic (`gflop_per_step`, as `measure_config`
+    counted it) at `peak` GFLOP/s and its traffic at `bandwidth` GB/s (one step tallied, after
+    an untallied one, in which Adam makes its state); and, from its `profile` (`profile_step`),
+    the time of its matmuls and convolutions (MATMUL_OPS) with the fraction of the peak the
+    step would reach if every other operator took no time."""
     step = build_step(cfg)[2]
-    flops = step_flops(step)  # also the untallied first step
+    step()
     with ByteTally() as tally:
         step()
     traffic, matmul_ms = sum(tally.bytes.values()), profile["kinds"]["matmul"]
-    return {"gflop_per_step": flops / 1e9, "mb_per_step": traffic / 1e6,
-            "arithmetic_ms": flops / peak / 1e6, "traffic_ms": traffic / bandwidth / 1e6,
-            "matmul_ms": matmul_ms, "matmul_only_peak_fraction": flops / matmul_ms / 1e6 / peak}
+    return {"gflop_per_step": gflop_per_step, "mb_per_step": traffic / 1e6,
+            "arithmetic_ms": gflop_per_step / peak * 1e3, "traffic_ms": traffic / bandwidth / 1e6,
+            "matmul_ms": matmul_ms, "matmul_only_peak_fraction": gflop_per_step / matmul_ms * 1e3 / peak}
 
 
 def print_roofline(name: str, r: dict, peak: float, bandwidth: float) -> None:
@@ -475,7 +477,8 @@ def main(argv=None) -> int:
         results["copy_bandwidth_gbs"] = bandwidth = copy_bandwidth_gbs()
         for name, cfg in runs[:1] + ([] if args.quick else runs[2:3]):  # default precisions
             top = peak_bf16 if cfg.bf16 else peak
-            results[f"{name}_roofline"] = r = roofline(cfg, results[f"{name}_profile"], top, bandwidth)
+            results[f"{name}_roofline"] = r = roofline(cfg, results[name]["gflop_per_step"],
+                                                       results[f"{name}_profile"], top, bandwidth)
             print_roofline(name, r, top, bandwidth)
     results.update({"peak_rss_mb": None, "time_to_miou_090_s": None})
     if not args.quick:

@@ -53,11 +53,16 @@ def test_quick_bench_writes_every_entry(tmp_path):
     assert roof["mb_per_step"] > 0 and roof["matmul_ms"] > 0 and 0 < roof["matmul_only_peak_fraction"]
 
 
+def tiny_config() -> TrainConfig:
+    """A step of milliseconds that still has every kind of operator of the default one."""
+    return TrainConfig(branches=2, hidden=8, encoder_width=2, batch_size=2, points_per_shape=16,
+                       bf16=False)
+
+
 def test_profile_kinds_add_up_to_the_step():
     """Every operator's self time lands in exactly one kind, and the kinds add up to the step;
     a model with branches has batched matmuls, and its ReLUs have a backward."""
-    cfg = TrainConfig(branches=2, hidden=8, encoder_width=2, batch_size=2, points_per_shape=16,
-                      bf16=False)
+    cfg = tiny_config()
     p = bench.profile_step(cfg, steps=2)
     assert abs(sum(p["kinds"].values()) - p["step_ms"]) < 1e-6 * max(1.0, p["step_ms"])
     names = {name for name, _ in p["ops"]}
@@ -79,10 +84,10 @@ def test_byte_tally_counts_the_bytes_of_each_operator_by_hand():
 
 
 def test_roofline_of_a_tiny_step_is_its_flop_count_over_the_given_peak():
-    cfg = TrainConfig(branches=2, hidden=8, encoder_width=2, batch_size=2, points_per_shape=16,
-                      bf16=False)
+    cfg = tiny_config()
     profile = {"kinds": {"matmul": 4.0, "other": 1.0}}  # ms per step
-    r = bench.roofline(cfg, profile, peak=1.0, bandwidth=2.0)  # 1 GFLOP/s and 2 GB/s
+    gflop = bench.step_flops(bench.build_step(cfg)[2]) / 1e9
+    r = bench.roofline(cfg, gflop, profile, peak=1.0, bandwidth=2.0)  # 1 GFLOP/s and 2 GB/s
     assert r["arithmetic_ms"] == pytest.approx(1000 * r["gflop_per_step"])
     assert r["traffic_ms"] == pytest.approx(1000 * r["mb_per_step"] / 1000 / 2)
     assert r["mb_per_step"] > 0 and r["matmul_ms"] == 4.0
