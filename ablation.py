@@ -233,9 +233,15 @@ def gamma_tag(variant: str, gamma: float) -> str:
     return f"{variant}-gamma{gamma:g}"
 
 
+# The paper's sweep trains each category with one gamma throughout, so a category's own late
+# gamma (config.CATEGORY_SETTINGS: the chair's from era 9 on) is switched off here.
+ONE_GAMMA_THROUGHOUT = ("--late-gamma-from-era", "0")
+
+
 def gamma_jobs(variant: str, gammas: list[float], categories: list[str],
                seeds: list[int]) -> list[Job]:
-    return [Job(c, s, gamma_tag(variant, g), (*variant_options(variant), "--gamma", repr(g)))
+    return [Job(c, s, gamma_tag(variant, g),
+                (*variant_options(variant), *ONE_GAMMA_THROUGHOUT, "--gamma", repr(g)))
             for g in gammas for c in categories for s in seeds]
 
 
@@ -313,6 +319,7 @@ def gamma_main(argv: list[str]) -> int:
     if not all(0 <= g < math.inf for g in args.gammas):
         ap.error(f"--gammas must be finite numbers >= 0, got {args.gammas}")
     refuse_options(extra, [*SWITCHES, "gamma"], "give --gammas and --variant before `--`")
+    refuse_options(extra, ["late_gamma_from_era", "late_gamma"], "the sweep trains one gamma throughout")
     jobs = gamma_jobs(args.variant, args.gammas, args.categories, args.seeds)
     runs = run_all(jobs, args.out, trainer_options(args.minutes, extra), args.parallel)
     text = (f"{args.variant}, test mIoU in % ({runs[0]['protocol']} shapes) and parts used, "

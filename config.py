@@ -10,8 +10,9 @@ switches).
 The defaults are the toy CPU run's (`python trainer.py`); beside each field that has one
 is the paper's value, or the release's where the paper gives none. `PAPER_SETTINGS` is
 `--paper`: the paper's training settings and the release's network and loss details at once
-(gamma is still chosen per category). The `bf16` default reads the CPU's flags
-(`cpu_has_native_bf16`). `TrainConfig.validate` refuses, before any step, settings that
+(gamma is still chosen per category). `CATEGORY_SETTINGS` holds what a toy category chooses
+itself, as the paper chooses gamma per category: the fields left None take it. The `bf16`
+default reads the CPU's flags (`cpu_has_native_bf16`). `TrainConfig.validate` refuses, before any step, settings that
 cannot train; `BEFORE_FIELD_EXISTED` says what a run saved before a field existed did.
 `parse_args` makes every field a command-line option of `python trainer.py`.
 `fast_cpu_settings` (flushed denormal floats and `keep_freed_memory`, a glibc malloc setting)
@@ -98,6 +99,27 @@ def from_era_on(start: int, era: int) -> bool:
     return start > 0 and era + 1 >= start
 
 
+# "Typically, different shape categories require different gamma values to achieve
+#  desirable segmentation quality, therefore tuning gamma is often necessary." (Section 3.2)
+# The toy categories' own choices, for the TrainConfig fields left None. Chairs: ten times
+# the default gamma from era 9 on (the paper's largest gamma, 0.02), which pushes down the
+# existence of the arms on armless chairs once the parts have formed. Continued from the
+# same era-8 runs, 3 seeds in bfloat16 and 3 in float32, it lifted the chair's mean by
+# 0.016 and 0.028 (5 of the 6 seeds; README, "What was tried", sessions 14 and 15). On
+# tables and lamps a late gamma of 0.01 lowered the means (-0.007, -0.016; session 13), so
+# they keep one gamma throughout.
+LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
+CATEGORY_SETTINGS: dict[str, dict] = {
+    "chair": dict(late_gamma_from_era=9, late_gamma=0.02),
+}
+NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA)  # tables, lamps, the paper's data
+
+
+def category_settings(category: str | None) -> dict:
+    """The fields a toy category chooses itself (None: the paper's data, which chooses none)."""
+    return {**NO_CATEGORY_SETTINGS, **CATEGORY_SETTINGS.get(category, {})}
+
+
 @dataclass
 class TrainConfig:
     """Defaults are the toy CPU run's; the paper's settings are given beside each field."""
@@ -163,10 +185,10 @@ class TrainConfig:
     # Not in the paper (one gamma throughout): from era `late_gamma_from_era` on (1-based;
     # 0 = never) L_sparse is weighted by `late_gamma` instead, so that the last eras push
     # the existence P_i of parts a shape lacks further down once the parts have formed
-    # (era_gamma). From era 9 in float32, 3 seeds each: chairs +0.024, tables -0.007,
-    # lamps -0.016 (README, "What was tried", session 13), so it is off.
-    late_gamma_from_era: int = 0
-    late_gamma: float = 0.01  # the late eras' gamma; 5x the default gamma
+    # (era_gamma). None (the default) = the toy category's choice, CATEGORY_SETTINGS: on
+    # for chairs, off for the rest and for the paper's data.
+    late_gamma_from_era: int | None = None
+    late_gamma: float | None = None  # the late eras' gamma; None = the category's (else LATE_GAMMA)
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
     sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
     beta: float = BETA  # weight of L_deform; paper: 100
@@ -221,6 +243,12 @@ class TrainConfig:
     # `test_miou`, for the curves and bench.py's quality clock). It never steers training:
     # keep/revert uses the training reconstruction only. About a second per era.
     track_test_miou: bool = True
+
+    def __post_init__(self):
+        """Fill the fields left None with the toy category's choice (CATEGORY_SETTINGS)."""
+        for name, value in category_settings(self.category if not self.data else None).items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
 
     def protocol(self) -> str:
         """Which shapes the test scores are of, as every printed and written score names it:
@@ -294,8 +322,8 @@ class TrainConfig:
 
 
 # What a run whose config.json (or checkpoint) predates a field did, where that differs from
-# the field's default now: such runs trained in float32.
-BEFORE_FIELD_EXISTED = {"bf16": False}
+# the field's default now: such runs trained in float32, with one gamma throughout.
+BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.
 # gamma still has to be chosen per category (OFFICIAL_NOTES.md lists the release's values).
@@ -331,7 +359,12 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     for f in fields(TrainConfig):
         default, flag = getattr(defaults, f.name), option(f.name)
         help_text = HELP.get(f.name, "see TrainConfig in config.py") + f" (default: {default})"
-        if f.name == "device":
+        if f.default is None and f.name in NO_CATEGORY_SETTINGS:  # the category's choice
+            ap.add_argument(flag, type=type(NO_CATEGORY_SETTINGS[f.name]), default=None,
+                            help="see TrainConfig in config.py (default: the toy category's, "
+                            "config.CATEGORY_SETTINGS; chair: "
+                            f"{category_settings('chair')[f.name]}, else {NO_CATEGORY_SETTINGS[f.name]})")
+        elif f.name == "device":
             ap.add_argument(flag, default=None, choices=["cpu", "cuda"], help="cuda when available")
         elif isinstance(default, bool):
             ap.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)

@@ -304,6 +304,9 @@ def test_gamma_table_counts_the_parts_used_by_hand(tmp_path):
     assert lines[0] == "| gamma | mug mIoU | mug parts |"
     assert lines[2] == "| 0.02 | 75.0 ± 7.1 | 2.5 ± 0.7 |"
     assert lines[3] == "| 0.001 | 60.0 ± 0.0 | 6.0 ± 0.0 |"
-    assert ablation.gamma_jobs("TDFR", [0.02], ["mug"], [0])[0].extra[-2:] == ("--gamma", "0.02")
+    extra = ablation.gamma_jobs("TDFR", [0.02], ["chair"], [0])[0].extra
+    assert extra[-4:] == ("--late-gamma-from-era", "0", "--gamma", "0.02")  # one gamma throughout
+    cfg, _ = config.parse_args(["--category", "chair", *extra])
+    assert [cfg.era_gamma(e) for e in (0, 8, 10)] == [0.02] * 3  # not the chair's own late gamma
     path = ablation.gamma_plot(runs, [0.02, 0.001], "TDFR", str(tmp_path / "gamma.png"))
     assert os.path.getsize(path) > 0

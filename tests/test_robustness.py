@@ -463,3 +463,14 @@ def test_a_checkpoint_from_before_bf16_existed_reads_as_float32(run_dir, tmp_pat
     del ckpt["config"]["bf16"]
     torch.save(ckpt, tmp_path / "old.pt")
     assert load_checkpoint(str(tmp_path / "old.pt"))[1].bf16 is False
+
+
+def test_a_chair_checkpoint_from_before_the_late_gamma_reads_as_one_gamma(run_dir, tmp_path):
+    """Runs saved before session 13 trained with one gamma throughout; the chair's own late
+    gamma (config.CATEGORY_SETTINGS) must not be read into them."""
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert ckpt["config"]["category"] == "chair"
+    del ckpt["config"]["late_gamma_from_era"], ckpt["config"]["late_gamma"]
+    torch.save(ckpt, tmp_path / "old.pt")
+    cfg = load_checkpoint(str(tmp_path / "old.pt"))[1]
+    assert (cfg.late_gamma_from_era, cfg.late_gamma) == (0, 0.01)

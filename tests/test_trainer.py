@@ -380,7 +380,29 @@ def test_a_fine_run_resumes_on_the_fine_grid(tmp_path, capsys):
 def test_late_gamma_takes_over_from_its_era_on():
     cfg = TrainConfig(gamma=0.002, late_gamma=0.01, late_gamma_from_era=3)
     assert [cfg.era_gamma(e) for e in range(4)] == [0.002, 0.002, 0.01, 0.01]  # eras 1-2, then 3-4
-    assert [TrainConfig(gamma=0.002).era_gamma(e) for e in range(4)] == [0.002] * 4  # 0 = never
+    never = TrainConfig(gamma=0.002, late_gamma_from_era=0)
+    assert [never.era_gamma(e) for e in range(12)] == [0.002] * 12  # 0 = never
+
+
+def test_each_toy_category_chooses_its_own_late_gamma():
+    """Section 3.2: gamma is chosen per category. The chair's own choice: 0.02 from era 9 on;
+    the table, the lamp and the paper's data keep one gamma; a value given always wins."""
+    def gammas(cfg):
+        return [cfg.era_gamma(e) for e in (0, 7, 8, 10)]  # eras 1, 8, 9 and 11
+    assert gammas(TrainConfig()) == gammas(TrainConfig(category="chair")) == [0.002, 0.002, 0.02, 0.02]
+    for other in [TrainConfig(category="table"), TrainConfig(category="lamp"),
+                  TrainConfig(data=__file__)]:  # data: the paper's files, whatever the category
+        assert (other.late_gamma_from_era, other.late_gamma) == (0, config.LATE_GAMMA)
+        assert gammas(other) == [0.002] * 4
+    assert gammas(TrainConfig(late_gamma_from_era=0)) == [0.002] * 4
+    assert gammas(TrainConfig(category="table", late_gamma_from_era=9)) == [0.002, 0.002, 0.01, 0.01]
+    # the command line: the same choices, and an option given wins over the category's
+    assert gammas(config.parse_args([])[0]) == [0.002, 0.002, 0.02, 0.02]
+    assert gammas(config.parse_args(["--category", "table"])[0]) == [0.002] * 4
+    assert gammas(config.parse_args(["--late-gamma-from-era", "0"])[0]) == [0.002] * 4
+    assert gammas(config.parse_args(["--late-gamma", "0.05"])[0]) == [0.002, 0.002, 0.05, 0.05]
+    assert gammas(config.parse_args(["--category", "lamp", "--late-gamma-from-era", "8"])[0]) == \
+        [0.002, 0.01, 0.01, 0.01]
 
 
 def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
