@@ -264,6 +264,8 @@ def test_options_the_variants_set_are_refused_after_the_separator(tmp_path):
         ablation.main(["--variants", "T", "--out", str(tmp_path), "--", "--no-deform"])
     with pytest.raises(SystemExit, match="--minutes"):
         ablation.main(["--variants", "T", "--out", str(tmp_path), "--", "--minutes", "3"])
+    with pytest.raises(SystemExit, match="one gamma throughout"):  # the gamma sweep's own rule
+        ablation.main(["gamma", "--out", str(tmp_path), "--", "--late-gamma", "0.05"])
 
 
 def fake_runs(root, rows):
