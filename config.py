@@ -12,8 +12,9 @@ is the paper's value, or the release's where the paper gives none. `PAPER_SETTIN
 `--paper`: the paper's training settings and the release's network and loss details at once
 (gamma is still chosen per category). `CATEGORY_SETTINGS` holds what a toy category chooses
 itself, as the paper chooses gamma per category: the fields left None take it. The `bf16`
-default reads the CPU's flags (`cpu_has_native_bf16`). `TrainConfig.validate` refuses, before any step, settings that
-cannot train; `BEFORE_FIELD_EXISTED` says what a run saved before a field existed did.
+default reads the CPU's flags (`cpu_has_native_bf16`). `TrainConfig.validate` refuses,
+before any step, settings that cannot train; `BEFORE_FIELD_EXISTED` says what a run saved
+before a field existed did.
 `parse_args` makes every field a command-line option of `python trainer.py`.
 `fast_cpu_settings` (flushed denormal floats and `keep_freed_memory`, a glibc malloc setting)
 is what `trainer.py` and `bench.py` set for the process before a step: faster, the same numbers.
@@ -105,7 +106,8 @@ def from_era_on(start: int, era: int) -> bool:
 # the default gamma from era 9 on (the paper's largest gamma, 0.02), which pushes down the
 # existence of the arms on armless chairs once the parts have formed. Continued from the
 # same era-8 runs, 3 seeds in bfloat16 and 3 in float32, it lifted the chair's mean by
-# 0.016 and 0.028 (5 of the 6 seeds; README, "What was tried", sessions 14 and 15). On
+# 0.016 and 0.028 (5 of the 6 seeds; README, "What was tried", sessions 14 and 15; the
+# main job's own draw, seed 0 on 2 threads, fell by 0.012: Quick start). On
 # tables and lamps a late gamma of 0.01 lowered the means (-0.007, -0.016; session 13), so
 # they keep one gamma throughout.
 LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
