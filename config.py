@@ -361,7 +361,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     for f in fields(TrainConfig):
         default, flag = getattr(defaults, f.name), option(f.name)
         help_text = HELP.get(f.name, "see TrainConfig in config.py") + f" (default: {default})"
-        if f.default is None and f.name in NO_CATEGORY_SETTINGS:  # the category's choice
+        if f.name in NO_CATEGORY_SETTINGS:  # default None: the toy category's choice
             ap.add_argument(flag, type=type(NO_CATEGORY_SETTINGS[f.name]), default=None,
                             help="see TrainConfig in config.py (default: the toy category's, "
                             "config.CATEGORY_SETTINGS; chair: "
