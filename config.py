@@ -362,10 +362,10 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         default, flag = getattr(defaults, f.name), option(f.name)
         help_text = HELP.get(f.name, "see TrainConfig in config.py") + f" (default: {default})"
         if f.name in NO_CATEGORY_SETTINGS:  # default None: the toy category's choice
+            chosen = "".join(f"{c}: {s[f.name]}, " for c, s in CATEGORY_SETTINGS.items() if f.name in s)
             ap.add_argument(flag, type=type(NO_CATEGORY_SETTINGS[f.name]), default=None,
                             help="see TrainConfig in config.py (default: the toy category's, "
-                            "config.CATEGORY_SETTINGS; chair: "
-                            f"{category_settings('chair')[f.name]}, else {NO_CATEGORY_SETTINGS[f.name]})")
+                            f"config.CATEGORY_SETTINGS; {chosen}else {NO_CATEGORY_SETTINGS[f.name]})")
         elif f.name == "device":
             ap.add_argument(flag, default=None, choices=["cpu", "cuda"], help="cuda when available")
         elif isinstance(default, bool):
