@@ -1,7 +1,7 @@
 """Why a score is what it is: where a trained model's co-segmentation goes wrong.
 
 The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
-it the four ways that explained the toy runs of this project (README, "Reading it honestly"):
+it the five ways that explained the toy runs of this project (README, "Reading it honestly"):
 
 1. **By structure.** The toy shapes carry a structure id (`chair/arms/4legs`,
    `lamp/arc/cone`, ...). A structure that scores far below the others points at the data
@@ -26,6 +26,12 @@ it the four ways that explained the toy runs of this project (README, "Reading i
    comparison, on as many training shapes: if the training shapes have them too, the
    network is imprecise between the cell centres it is fitted at, not only on new shapes.
 
+5. **Branches in another role.** Per structure group, the branches that mostly carry a
+   part other than the one the branch -> part mapping gives them: a branch that is the
+   shade in most lamps and the pole in arc lamps. The mapping is one part per branch for
+   the whole category (Sec. 4.1), so such a branch loses all those points at once, however
+   well the shape is reconstructed.
+
 It also prints the mIoU when the argmax ignores the branches a shape's own P_i says are
 absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's label
 rule (Sec. 4.1 takes argmax_i O_i with O_i = P_i G_i), so no score in this project uses it;
@@ -49,6 +55,11 @@ from metrics import mean_iou, per_shape_part_iou
 from shapes import subset
 
 
+# A branch that holds less than this share of a structure group's points there is not
+# a role: such points are strays or a boundary that bleeds (sections 2 and 3), not a branch
+# that means another part (`role_changes`).
+ROLE_MIN_SHARE = 0.01
+
 # max_i O_i(p) at or below this: no branch puts the point inside. 0.1 lies far below the 0.5
 # that decides inside, so the argmax there compares values that all say "empty".
 UNCLAIMED_BELOW = 0.1
@@ -60,15 +71,41 @@ def unclaimed(model, shapes) -> np.ndarray:
     return np.concatenate(best) <= UNCLAIMED_BELOW
 
 
-def by_structure(iou: np.ndarray, structures: list, depth: int | None = None) -> list:
-    """Per structure id (its first `depth` fields, "/"-separated; None = all of it): the
-    number of shapes and the mean IoU of each part, from per-shape IoUs (S, K).
-    Returns [(structure, n_shapes, (K,) mean IoU)], sorted by structure."""
+def structure_groups(structures: list, depth: int | None = None) -> list:
+    """The shapes of each structure id cut to its first `depth` fields ("/"-separated;
+    None = all of it): [(structure, [shape indices])], sorted by structure."""
     groups = defaultdict(list)
     for s, structure in enumerate(structures):
         groups["/".join(structure.split("/")[:depth])].append(s)
+    return sorted(groups.items())
+
+
+def by_structure(iou: np.ndarray, structures: list, depth: int | None = None) -> list:
+    """Per structure group (`structure_groups`): the number of shapes and the mean IoU of
+    each part, from per-shape IoUs (S, K). Returns [(structure, n_shapes, (K,) mean IoU)]."""
     return [(name, len(members), iou[members].mean(axis=0))
-            for name, members in sorted(groups.items())]
+            for name, members in structure_groups(structures, depth)]
+
+
+def role_changes(branch_of_point: list, truth: list, structures: list, mapping: np.ndarray,
+                 n_parts: int, depth: int | None = None, min_share: float = ROLE_MIN_SHARE) -> list:
+    """The branches that, within a structure group, mostly carry a part other than the one
+    the branch -> part mapping labels them with: the branch means one part in these shapes
+    and another elsewhere. Only branches holding at least `min_share` of the group's points
+    count. Returns [(structure, branch, labelled part, carried part, points of the carried
+    part, points of the branch)], by structure then branch."""
+    found = []
+    for name, members in structure_groups(structures, depth):
+        counts = np.zeros((len(mapping), n_parts), np.int64)  # (N, K): branch x true part
+        for s in members:
+            np.add.at(counts, (np.asarray(branch_of_point[s]), np.asarray(truth[s])), 1)
+        held = counts.sum(axis=1)  # (N,)
+        for i in np.flatnonzero(held >= min_share * counts.sum()):
+            carried = int(counts[i].argmax())
+            if carried != mapping[i]:
+                found.append((name, int(i), int(mapping[i]), carried, int(counts[i, carried]),
+                              int(held[i])))
+    return found
 
 
 def stray_points(predicted: list, truth: list, existence: np.ndarray, mapping: np.ndarray,
@@ -154,6 +191,18 @@ def print_unclaimed(model, labels, test, train) -> None:
     print(line)
 
 
+def print_role_changes(labels, test, depth: int | None) -> None:
+    """Section 5 of the docstring, grouped as the by-structure lines are."""
+    names = test.part_names
+    found = role_changes(labels.branch_of_point, test.surface_labels, test.structures,
+                         labels.mapping, len(names), depth)
+    print(f"branches in another role (holding >= {ROLE_MIN_SHARE:.0%} of a group's points, "
+          f"mostly of a part other than their label):" + ("" if found else " none"))
+    for name, i, labelled, carried, n_carried, n_held in found:
+        print(f"  {name:28s} branch {i} (labelled {names[labelled]}) carries "
+              f"{names[carried]} {n_carried} of its {n_held} points")
+
+
 def print_diagnosis(model, test, depth: int | None, resolution: int, train=None) -> None:
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
@@ -164,6 +213,7 @@ def print_diagnosis(model, test, depth: int | None, resolution: int, train=None)
         for name, n, part_iou in by_structure(iou, test.structures, depth):
             parts = ", ".join(f"{p} {v:.3f}" for p, v in zip(names, part_iou))
             print(f"  {name:28s} {n:4d}  {part_iou.mean():.3f}   {parts}")
+        print_role_changes(labels, test, depth)
     for j in optional_parts(truth, len(names)):
         found = stray_points(labels.predicted, truth, labels.existence, labels.mapping, j)
         print(f"optional part {names[j]!r}: {found['shapes_with_strays']} of the "

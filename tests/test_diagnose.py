@@ -50,6 +50,28 @@ def test_a_wrong_point_is_measured_to_the_nearest_point_of_its_predicted_part():
     assert diagnose.wrong_point_distances(truth, truth, points).shape == (0,)
 
 
+def test_a_branch_in_another_role_is_found_per_structure():
+    # parts 0 pole, 1 shade; branch 0 -> pole, branch 1 -> shade (the mapping). Grouped by
+    # "lamp/desk" and "lamp/arc". In lamp/arc, branch 0 carries pole 1 + 2 = 3 and shade 1,
+    # branch 1 pole 2 and shade 1 + 3 = 4: each mostly its own part, so nothing is found.
+    mapping = np.array([0, 1])
+    structures = ["lamp/desk/cone", "lamp/arc/cone", "lamp/arc/drum"]
+    truth = [np.array([0, 0, 1, 1]), np.array([0, 0, 0, 1, 1]), np.array([0, 0, 1, 1, 1])]
+    branch = [np.array([0, 0, 1, 1]), np.array([1, 1, 0, 1, 0]), np.array([0, 0, 1, 1, 1])]
+    found = diagnose.role_changes(branch, truth, structures, mapping, n_parts=2, depth=2,
+                                  min_share=0.1)
+    assert found == []
+    branch[2] = np.array([1, 1, 0, 0, 0])  # shape 2: its poles to branch 1, its shades to 0
+    found = diagnose.role_changes(branch, truth, structures, mapping, n_parts=2, depth=2,
+                                  min_share=0.1)
+    # lamp/arc now: branch 0 carries pole 1, shade 1 + 3 = 4 (labelled pole: changed);
+    # branch 1 carries pole 2 + 2 = 4, shade 1 (labelled shade: changed).
+    assert found == [("lamp/arc", 0, 0, 1, 4, 5), ("lamp/arc", 1, 1, 0, 4, 5)]
+    # a branch holding fewer than min_share of a group's points is left out (a stray)
+    assert diagnose.role_changes(branch, truth, structures, mapping, n_parts=2, depth=2,
+                                 min_share=0.6) == []
+
+
 def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, capsys):
     assert trainer.main(tiny_args(tmp_path, n_test=6)) == 0
     capsys.readouterr()
@@ -58,6 +80,7 @@ def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, ca
     assert "by structure" in out and "chair/" in out and "optional part 'arms'" in out
     assert "not the paper's rule" in out and "confusion (rows: true part" in out
     assert "unclaimed points (every O_i <= 0.1)" in out and "training shapes" in out
+    assert "branches in another role" in out
     assert diagnose.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("diagnose.py:") and len(err.splitlines()) == 1
