@@ -51,7 +51,7 @@ from collections import Counter, defaultdict
 import numpy as np
 
 from evaluate import PAPER_EXISTENCE_THRESHOLD, label_parts, load_run, segment_with_best
-from metrics import mean_iou, per_shape_part_iou
+from metrics import branch_part_counts, mean_iou, per_shape_part_iou
 from shapes import subset
 
 
@@ -94,11 +94,10 @@ def role_changes(branch_of_point: list, truth: list, structures: list, mapping: 
     and another elsewhere. Only branches holding at least `min_share` of the group's points
     count. Returns [(structure, branch, labelled part, carried part, points of the carried
     part, points of the branch)], by structure then branch."""
+    per_shape = branch_part_counts(branch_of_point, truth, len(mapping), n_parts)  # (S, N, K)
     found = []
     for name, members in structure_groups(structures, depth):
-        counts = np.zeros((len(mapping), n_parts), np.int64)  # (N, K): branch x true part
-        for s in members:
-            np.add.at(counts, (np.asarray(branch_of_point[s]), np.asarray(truth[s])), 1)
+        counts = per_shape[members].sum(axis=0)  # (N, K): branch x true part in the group
         held = counts.sum(axis=1)  # (N,)
         for i in np.flatnonzero(held >= min_share * counts.sum()):
             carried = int(counts[i].argmax())
