@@ -37,7 +37,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from encoder import Z_DIM, Encoder, EncoderOutput, identity_affine
+from encoder import RELEASE_AFFINE_BOUND, Z_DIM, Encoder, EncoderOutput, identity_affine
 
 DEFORMER_SLOPE = 0.02  # NOTE(official code): D_i uses leaky ReLU with slope 0.02
 TEMPLATE_SLOPE = 0.0  # NOTE(official code): G_i uses plain ReLU
@@ -217,13 +217,15 @@ class DAENet(nn.Module):
 
     def __init__(self, n_branches: int = 8, resolution: int = 16, encoder_width: int = 8,
                  hidden: int = 32, deform: bool = True, affine: bool = True,
-                 template_latent: bool = False):
+                 template_latent: bool = False, affine_bound: float = RELEASE_AFFINE_BOUND,
+                 translation_bound: float = RELEASE_AFFINE_BOUND):
         """deform=False drops D_i (the ablation's T); affine=False drops A_i and
-        template_latent=True conditions G_i on Z_i (both together: the ablation's B)."""
+        template_latent=True conditions G_i on Z_i (both together: the ablation's B);
+        affine_bound and translation_bound bound A_i - [I | 0] (encoder.RELEASE_AFFINE_BOUND)."""
         super().__init__()
         self.n_branches, self.resolution, self.use_deform = n_branches, resolution, deform
         self.use_affine = affine
-        self.encoder = Encoder(n_branches, resolution, encoder_width)
+        self.encoder = Encoder(n_branches, resolution, encoder_width, affine_bound, translation_bound)
         self.branches = Branches(n_branches, hidden, affine=affine, template_latent=template_latent)
 
     def forward(self, voxels: torch.Tensor, points: torch.Tensor) -> BranchOutput:

@@ -181,6 +181,10 @@ class TrainConfig:
     # The ablation's base model B (Section 4.2; ablation.py): affine=False drops A_i
     # (p_i^local = p), template_latent=True conditions G_i on the shape's Z_i, G_i(p, Z_i).
     affine: bool = True  # use the affine transforms A_i (False = the ablation's B)
+    # The largest |entry| of A_i - [I | 0]: of its 3 x 3 part (scale and shear) and of its
+    # translation column. Release: 0.5 each (encoder.RELEASE_AFFINE_BOUND); the paper gives none.
+    affine_bound: float = 0.5
+    translation_bound: float = 0.5
     template_latent: bool = False  # G_i(p_hat, Z_i) instead of a shared template G_i(p_hat)
     # --- loss (Eq. 6) ---
     gamma: float = 0.002  # weight of L_sparse; paper: chosen per category from 0.02/0.01/0.002/0.001
@@ -285,7 +289,7 @@ class TrainConfig:
                 raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")
         if self.alpha == 0 and self.sum_weight == 0:
             raise ValueError("--alpha 0 with --sum-weight 0 leaves no reconstruction loss to train on")
-        for name in ["lr", "keep_tolerance"]:
+        for name in ["lr", "keep_tolerance", "affine_bound", "translation_bound"]:
             value = getattr(self, name)
             if not 0 < value < math.inf:
                 raise ValueError(f"{option(name)} must be a finite number > 0, got {value}")

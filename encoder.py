@@ -33,6 +33,11 @@ LEAKY_SLOPE = 0.02  # NOTE(official code): leaky ReLU slope of the release's enc
 EXISTENCE_LOGIT_SHIFT = -8.0
 # The encoder's last grid before the 4^3 -> 1 convolution.
 FINAL_GRID = 4
+# NOTE(official code): every entry of A_i - [I | 0] lies within +-0.5 (see Encoder.forward):
+# a scale of 0.5-1.5, a shear of at most 0.5 and a move of at most half the unit cube. The
+# paper gives no bound. `affine_bound` (the 3 x 3 part) and `translation_bound` (the last
+# column) widen or narrow it; 0.5 each is the release.
+RELEASE_AFFINE_BOUND = 0.5
 
 
 @dataclass
@@ -53,12 +58,22 @@ def check_resolution(resolution: int) -> None:
 class Encoder(nn.Module):
     """E: V (B, R, R, R) -> A_i (B, N, 3, 4), Z_i (B, N, 4), P_i (B, N)."""
 
-    def __init__(self, n_branches: int, resolution: int = 64, width: int = 16):
+    def __init__(self, n_branches: int, resolution: int = 64, width: int = 16,
+                 affine_bound: float = RELEASE_AFFINE_BOUND,
+                 translation_bound: float = RELEASE_AFFINE_BOUND):
         super().__init__()
         check_resolution(resolution)
         if n_branches < 1 or width < 1:
             raise ValueError(f"need n_branches >= 1 and width >= 1, got {n_branches}, {width}")
+        if not (affine_bound > 0 and translation_bound > 0):
+            raise ValueError(f"need affine_bound > 0 and translation_bound > 0, "
+                             f"got {affine_bound}, {translation_bound}")
         self.n_branches, self.resolution = n_branches, resolution
+        # sigmoid(.) - 0.5 lies in (-0.5, 0.5); times this (3, 4) factor, each entry of
+        # A_i - [I | 0] lies within its bound. All ones (the release) leaves it as it is.
+        bounds = torch.full((3, 4), affine_bound)
+        bounds[:, 3] = translation_bound
+        self.register_buffer("offset_scale", bounds / RELEASE_AFFINE_BOUND, persistent=False)
         n_down = int(math.log2(resolution // FINAL_GRID))  # 2, 3 or 4 stride-2 layers
         layers, c_in = [], 1
         for k in range(n_down):
@@ -89,8 +104,9 @@ class Encoder(nn.Module):
         latent = pose[..., :Z_DIM]  # Z_i = sigmoid(.), (B, N, Z)   NOTE(official code)
         # NOTE(official code): A_i = [I | 0] + (sigmoid(.) - 0.5): the affine is learned as a
         # bounded offset from the identity, so p_local = A_i p' starts near p and every
-        # entry of A_i - [I | 0] stays in [-0.5, 0.5].
-        offset = (pose[..., Z_DIM:] - 0.5).view(B, self.n_branches, 3, 4)  # (B, N, 3, 4)
+        # entry of A_i - [I | 0] stays in [-0.5, 0.5] (RELEASE_AFFINE_BOUND; offset_scale
+        # widens it).
+        offset = (pose[..., Z_DIM:] - 0.5).view(B, self.n_branches, 3, 4) * self.offset_scale  # (B, N, 3, 4)
         affine = offset + identity_affine(voxels.device, voxels.dtype)
         return EncoderOutput(affine=affine, latent=latent, existence=existence)
 

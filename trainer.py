@@ -49,7 +49,8 @@ OCCUPIED = 0.5  # a point is reconstructed as inside when O_max(p) > 0.5 (IoU, S
 
 def build_model(cfg: TrainConfig) -> DAENet:
     return DAENet(cfg.branches, cfg.voxel_resolution, cfg.encoder_width, cfg.hidden, cfg.deform,
-                  affine=cfg.affine, template_latent=cfg.template_latent)
+                  affine=cfg.affine, template_latent=cfg.template_latent,
+                  affine_bound=cfg.affine_bound, translation_bound=cfg.translation_bound)
 
 
 # ----------------------------------------------------------------------------- data

@@ -38,6 +38,32 @@ def test_encoder_outputs_for_every_resolution(R):
     assert (out.affine - torch.eye(3, 4)).abs().max() <= 0.5
 
 
+def test_affine_bounds_scale_the_offset_from_the_identity():
+    """A_i = [I | 0] + (sigmoid(.) - 0.5) * bound / 0.5 (encoder.RELEASE_AFFINE_BOUND): with the
+    pose head's output fixed at log 3, sigmoid = 3/4, so every entry of A_i - [I | 0] is 1/4
+    of its bound's range: 0.125 for the 3 x 3 part with affine_bound 0.25, 0.5 for the
+    translation with translation_bound 1.0; an output of 0 gives A_i = [I | 0] at any bound."""
+    voxels = (torch.rand(2, 16, 16, 16) > 0.5).float()
+    enc = Encoder(n_branches=2, resolution=16, width=2, affine_bound=0.25, translation_bound=1.0)
+    with torch.no_grad():
+        enc.pose_head.weight.zero_()
+        enc.pose_head.bias.fill_(torch.log(torch.tensor(3.0)).item())
+    offset = enc(voxels).affine - torch.eye(3, 4)
+    expected = torch.tensor([0.125, 0.125, 0.125, 0.5]).expand(2, 2, 3, 4)
+    assert torch.allclose(offset, expected, atol=1e-6)
+    with torch.no_grad():
+        enc.pose_head.bias.zero_()
+    assert torch.equal(enc(voxels).affine, torch.eye(3, 4).expand(2, 2, 3, 4))
+    # the release's bound: the same head output moves each entry by 1/4 of 1, i.e. 0.25
+    release = Encoder(n_branches=2, resolution=16, width=2)
+    release.load_state_dict(enc.state_dict())
+    with torch.no_grad():
+        release.pose_head.bias.fill_(torch.log(torch.tensor(3.0)).item())
+    assert torch.allclose(release(voxels).affine - torch.eye(3, 4), torch.tensor(0.25), atol=1e-6)
+    with pytest.raises(ValueError, match="affine_bound > 0"):
+        Encoder(2, resolution=16, translation_bound=0.0)
+
+
 def test_encoder_rejects_bad_resolution_and_shape():
     with pytest.raises(ValueError, match="one of"):
         Encoder(4, resolution=20)

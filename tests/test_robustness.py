@@ -172,6 +172,8 @@ def test_cli_prints_bad_data_as_one_line_and_exits_2(tmp_path, data, capsys, mon
     (["--dead-threshold", "1.5"], "--dead-threshold must be in [0, 1], got 1.5"),
     (["--outside-clamp", "2"], "--outside-clamp must be in [0, 1)"),
     (["--keep-tolerance", "0"], "--keep-tolerance must be a finite number > 0"),
+    (["--translation-bound", "-1"], "--translation-bound must be a finite number > 0"),
+    (["--affine-bound", "inf"], "--affine-bound must be a finite number > 0"),
     (["--voxel-resolution", "24"], "--voxel-resolution must be 16, 32 or 64, got 24"),
     (["--category", "spaceship"], "unknown toy category 'spaceship'"),
     (["--data", "/no/such.hdf5"], "--data: no such file /no/such.hdf5"),
