@@ -1,7 +1,8 @@
 """Why a score is what it is: where a trained model's co-segmentation goes wrong.
 
 The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
-it the five ways that explained the toy runs of this project (README, "Reading it honestly"):
+it the five ways that explained the toy runs of this project (README, "Reading it honestly"),
+and reads one thing that needs no labels (6):
 
 1. **By structure.** The toy shapes carry a structure id (`chair/arms/4legs`,
    `lamp/arc/cone`, ...). A structure that scores far below the others points at the data
@@ -32,6 +33,13 @@ it the five ways that explained the toy runs of this project (README, "Reading i
    the whole category (Sec. 4.1), so such a branch loses all those points at once, however
    well the shape is reconstructed.
 
+6. **A_i at its bound.** Every entry of A_i - [I | 0] comes out of a sigmoid and lies within
+   a bound (encoder.RELEASE_AFFINE_BOUND: a scale of 0.5-1.5, a move of half the cube).
+   Near the bound the sigmoid is flat, so the reconstruction can hardly pull that entry
+   further: a part that would need to move or stretch further has to be drawn by another
+   branch, or bent by D_i. This counts, on the shapes where P_i > 0.5, the entries within
+   AT_BOUND of their bound, for the 3 x 3 part and the translation. It needs no labels.
+
 It also prints the mIoU when the argmax ignores the branches a shape's own P_i says are
 absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's label
 rule (Sec. 4.1 takes argmax_i O_i with O_i = P_i G_i), so no score in this project uses it;
@@ -50,7 +58,10 @@ from collections import Counter, defaultdict
 
 import numpy as np
 
-from evaluate import PAPER_EXISTENCE_THRESHOLD, label_parts, load_run, segment_with_best
+import torch
+
+from encoder import RELEASE_AFFINE_BOUND
+from evaluate import LABEL_BATCH, PAPER_EXISTENCE_THRESHOLD, label_parts, load_run, segment_with_best
 from metrics import branch_part_counts, mean_iou, per_shape_part_iou
 from shapes import subset
 
@@ -63,6 +74,36 @@ ROLE_MIN_SHARE = 0.01
 # max_i O_i(p) at or below this: no branch puts the point inside. 0.1 lies far below the 0.5
 # that decides inside, so the argmax there compares values that all say "empty".
 UNCLAIMED_BELOW = 0.1
+
+
+# An entry of A_i - [I | 0] beyond this share of its bound is at the bound: there
+# sigmoid(.) is above 0.95 or below 0.05, and its slope under a fifth of its slope at 0.5.
+AT_BOUND = 0.9
+
+
+def bound_shares(offset: np.ndarray, existence: np.ndarray, bounds: np.ndarray,
+                 near: float = AT_BOUND) -> np.ndarray:
+    """offset A_i - [I | 0] (S, N, 3, 4), existence P_i (S, N), bounds (3, 4) -> (N, 2): per
+    branch, over the shapes where P_i > 0.5, the share of the 3 x 3 part's entries and of
+    the translation's entries with |entry| > near * bound (nan where no shape has it)."""
+    at = np.abs(offset) > near * bounds  # (S, N, 3, 4)
+    shares = np.full((offset.shape[1], 2), np.nan)
+    for i in range(offset.shape[1]):
+        on = existence[:, i] > PAPER_EXISTENCE_THRESHOLD
+        if on.any():
+            shares[i] = at[on, i, :, :3].mean(), at[on, i, :, 3].mean()
+    return shares
+
+
+@torch.no_grad()
+def affine_offsets(model, shapes) -> tuple[np.ndarray, np.ndarray]:
+    """E's A_i - [I | 0] (S, N, 3, 4) and P_i (S, N) on `shapes`, in batches."""
+    offsets, existence = [], []
+    for start in range(0, len(shapes), LABEL_BATCH):
+        code = model.encoder(shapes.voxels[start:start + LABEL_BATCH])
+        offsets.append((code.affine - torch.eye(3, 4)).numpy())
+        existence.append(code.existence.numpy())
+    return np.concatenate(offsets), np.concatenate(existence)
 
 
 def unclaimed(model, shapes) -> np.ndarray:
@@ -202,6 +243,25 @@ def print_role_changes(labels, test, depth: int | None) -> None:
               f"{names[carried]} {n_carried} of its {n_held} points")
 
 
+def print_bound_shares(model, test) -> None:
+    """Section 6 of the docstring: all branches together, then the branch most at its bound."""
+    offset, existence = affine_offsets(model, test)
+    bounds = (model.encoder.offset_scale * RELEASE_AFFINE_BOUND).numpy()  # (3, 4)
+    shares = bound_shares(offset, existence, bounds)
+    on = existence > PAPER_EXISTENCE_THRESHOLD  # (S, N)
+    if not on.any():
+        print(f"A_i at its bound: no branch has P_i > {PAPER_EXISTENCE_THRESHOLD} on any shape")
+        return
+    weights = on.sum(axis=0)  # shapes per branch
+    used = weights > 0
+    linear, moved = (np.average(shares[used, k], weights=weights[used]) for k in (0, 1))
+    worst = int(np.nanargmax(shares.sum(axis=1)))
+    print(f"A_i at its bound (entries of A_i - [I | 0] beyond {AT_BOUND:.0%} of their bound "
+          f"{bounds[0, 0]:g} / {bounds[0, 3]:g}, on the shapes where P_i > "
+          f"{PAPER_EXISTENCE_THRESHOLD}): 3x3 part {linear:.0%}, translation {moved:.0%}; most: "
+          f"branch {worst} ({shares[worst, 0]:.0%}, {shares[worst, 1]:.0%} on {weights[worst]} shapes)")
+
+
 def print_diagnosis(model, test, depth: int | None, resolution: int, train=None) -> None:
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
@@ -227,6 +287,7 @@ def print_diagnosis(model, test, depth: int | None, resolution: int, train=None)
             print()
     print_wrong_points(labels, test, resolution)
     print_unclaimed(model, labels, test, train)
+    print_bound_shares(model, test)
     gated = label_parts(model, test, existence_gate=PAPER_EXISTENCE_THRESHOLD)
     print(f"mIoU if the argmax ignored branches with P_i < {PAPER_EXISTENCE_THRESHOLD} "
           f"(a diagnostic, not the paper's rule): "

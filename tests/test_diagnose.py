@@ -80,7 +80,7 @@ def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, ca
     assert "by structure" in out and "chair/" in out and "optional part 'arms'" in out
     assert "not the paper's rule" in out and "confusion (rows: true part" in out
     assert "unclaimed points (every O_i <= 0.1)" in out and "training shapes" in out
-    assert "branches in another role" in out
+    assert "branches in another role" in out and "A_i at its bound" in out
     assert diagnose.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("diagnose.py:") and len(err.splitlines()) == 1
@@ -142,3 +142,37 @@ def test_unclaimed_points_are_those_where_every_branch_says_empty():
         model.branches.template.biases[-1][1].fill_(20.0)
     assert not diagnose.unclaimed(model, shapes).any()
     assert len(diagnose.unclaimed(model, subset(shapes, [2, 0]))) == 64
+
+
+def test_entries_of_a_i_at_their_bound_are_counted_where_the_branch_exists():
+    """Bounds 0.5 (3 x 3) and 1.0 (translation), AT_BOUND 0.9: at means |entry| > 0.45 or
+    > 0.9. Branch 0 exists on both shapes: 2 of its 18 3x3 entries are at (0.46, -0.47; 0.44
+    is not) and 1 of its 6 translations (0.95; 0.5 is not). Branch 1 exists on none."""
+    offset = np.zeros((2, 2, 3, 4))
+    offset[0, 0, 0, 0], offset[0, 0, 1, 3], offset[0, 0, 2, 2] = 0.46, 0.95, 0.44
+    offset[1, 0, 0, 0], offset[1, 0, 2, 3] = -0.47, 0.5
+    offset[:, 1] = 0.49  # at every bound, but the branch is absent
+    existence = np.array([[0.9, 0.2], [0.8, 0.1]])
+    bounds = np.full((3, 4), 0.5)
+    bounds[:, 3] = 1.0
+    shares = diagnose.bound_shares(offset, existence, bounds)
+    assert np.allclose(shares[0], [2 / 18, 1 / 6]) and np.isnan(shares[1]).all()
+
+
+def test_affine_offsets_read_a_i_from_the_encoder():
+    """Pose head fixed at log 3: sigmoid 3/4, so every entry of A_i - [I | 0] is 0.25, below
+    0.9 of the release's 0.5; at 20 it is 0.5 - 2e-9, at the bound."""
+    import torch
+
+    shapes, model = shapes_and_model_with_existence([0.9, 0.2])
+    with torch.no_grad():
+        model.encoder.pose_head.weight.zero_()
+        model.encoder.pose_head.bias.fill_(float(np.log(3.0)))
+    offset, existence = diagnose.affine_offsets(model, shapes)
+    assert offset.shape == (3, 2, 3, 4) and np.allclose(offset, 0.25, atol=1e-6)
+    assert np.allclose(existence, [[0.9, 0.2]] * 3, atol=1e-6)
+    with torch.no_grad():
+        model.encoder.pose_head.bias.fill_(20.0)
+    offset, existence = diagnose.affine_offsets(model, shapes)
+    shares = diagnose.bound_shares(offset, existence, np.full((3, 4), 0.5))
+    assert np.allclose(shares[0], [1.0, 1.0]) and np.isnan(shares[1]).all()
