@@ -244,7 +244,8 @@ def print_role_changes(labels, test, depth: int | None) -> None:
 
 
 def print_bound_shares(model, test) -> None:
-    """Section 6 of the docstring: all branches together, then the branch most at its bound."""
+    """Section 6 of the docstring: all branches together, then the branch with the most
+    entries at the bound."""
     offset, existence = affine_offsets(model, test)
     bounds = (model.encoder.offset_scale * RELEASE_AFFINE_BOUND).numpy()  # (3, 4)
     shares = bound_shares(offset, existence, bounds)
@@ -255,7 +256,8 @@ def print_bound_shares(model, test) -> None:
     weights = on.sum(axis=0)  # shapes per branch
     used = weights > 0
     linear, moved = (np.average(shares[used, k], weights=weights[used]) for k in (0, 1))
-    worst = int(np.nanargmax(shares.sum(axis=1)))
+    # the branch with the most entries at the bound (share of its 12 times its shapes)
+    worst = int(np.argmax(np.nan_to_num(shares @ np.array([9.0, 3.0])) * weights))
     print(f"A_i at its bound (entries of A_i - [I | 0] beyond {AT_BOUND:.0%} of their bound "
           f"{bounds[0, 0]:g} / {bounds[0, 3]:g}, on the shapes where P_i > "
           f"{PAPER_EXISTENCE_THRESHOLD}): 3x3 part {linear:.0%}, translation {moved:.0%}; most: "
