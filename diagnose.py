@@ -39,6 +39,8 @@ and reads one thing that needs no labels (6):
    further: a part that would need to move or stretch further has to be drawn by another
    branch, or bent by D_i. This counts, on the shapes where P_i > 0.5, the entries within
    AT_BOUND of their bound, for the 3 x 3 part and the translation. It needs no labels.
+   Widening the bound (`--affine-bound`, `--translation-bound`) did not free the 3 x 3
+   entries: as many sat at a bound of 1 as at 0.5 (README, "What was tried", session 19).
 
 It also prints the mIoU when the argmax ignores the branches a shape's own P_i says are
 absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's label
@@ -57,7 +59,6 @@ import sys
 from collections import Counter, defaultdict
 
 import numpy as np
-
 import torch
 
 from encoder import RELEASE_AFFINE_BOUND
