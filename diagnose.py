@@ -61,7 +61,7 @@ from collections import Counter, defaultdict
 import numpy as np
 import torch
 
-from encoder import RELEASE_AFFINE_BOUND
+from encoder import RELEASE_AFFINE_BOUND, identity_affine
 from evaluate import LABEL_BATCH, PAPER_EXISTENCE_THRESHOLD, label_parts, load_run, segment_with_best
 from metrics import branch_part_counts, mean_iou, per_shape_part_iou
 from shapes import subset
@@ -102,7 +102,7 @@ def affine_offsets(model, shapes) -> tuple[np.ndarray, np.ndarray]:
     offsets, existence = [], []
     for start in range(0, len(shapes), LABEL_BATCH):
         code = model.encoder(shapes.voxels[start:start + LABEL_BATCH])
-        offsets.append((code.affine - torch.eye(3, 4)).numpy())
+        offsets.append((code.affine - identity_affine()).numpy())
         existence.append(code.existence.numpy())
     return np.concatenate(offsets), np.concatenate(existence)
 
