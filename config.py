@@ -237,6 +237,13 @@ class TrainConfig:
     # reconstruction error than the last kept era. The paper says "better"; the tolerance lets
     # a revive that splits or merges a part survive a tiny loss of IoU.
     keep_tolerance: float = 1.05
+    # Not in the paper or the release (session 20's trial, README "What was tried"): an era
+    # that the keep rule would revert trains on for one more era from its own weights, with no
+    # revives, and is judged again at that era's end against the same kept IoU; reverting then
+    # undoes both eras. So a revived branch gets two eras to be rebuilt before its revive is
+    # judged. The last era gets no grace era (nothing follows it to judge), nor one whose
+    # next era trains on another grid (fine_from_era: its IoU would not compare).
+    revive_grace: bool = False
     iou_points_per_shape: int = 2048  # points per shape for the era-end IoU and existence rates
     # --- run ---
     seed: int = 0  # seed of the weights and of the batch order

@@ -144,6 +144,14 @@ def keep_era(iou: float, kept_iou: float | None, tolerance: float) -> bool:
     return kept_iou is None or (1.0 - iou) < tolerance * (1.0 - kept_iou)
 
 
+def judge_era(iou: float, kept_iou: float | None, tolerance: float, grace: bool) -> str:
+    """"keep" if keep_era keeps the era; otherwise "grace" (train one more era from these
+    weights, then judge again; TrainConfig.revive_grace) if `grace` allows it, else "revert"."""
+    if keep_era(iou, kept_iou, tolerance):
+        return "keep"
+    return "grace" if grace else "revert"
+
+
 # ----------------------------------------------------------------------------- training
 def new_optimizer(model: DAENet, lr: float) -> torch.optim.Adam:
     """Adam (Section 3.4) over every weight of the model. `foreach=True` updates all of the
@@ -201,6 +209,7 @@ class Trainer:
         self.kept_iou: float | None = None
         self.existence_rate = torch.zeros(cfg.branches)
         self.kept_state = None
+        self.on_grace = False  # this era is the grace era of one the keep rule would revert
         self.stop_requested = False  # set by Ctrl-C (stop_on_ctrl_c): stop before the next step
 
     # --- checkpoint of the last kept era, plus what is needed to continue exactly
@@ -210,6 +219,8 @@ class Trainer:
                 "step": self.step, "ages": self.ages, "kept_iou": self.kept_iou,
                 "kept_iou_resolution": self.kept_iou_resolution,
                 "existence_rate": self.existence_rate, "history": self.history,
+                # in a grace era's checkpoint: the judged era's own weights, which train on
+                "grace_model": self.model.state_dict() if self.on_grace else None,
                 "rng_torch": torch.get_rng_state(), "rng_batches": self.gen.get_state(),
                 # revive draws on the model's device: on a GPU from the CUDA generator
                 "rng_cuda": torch.cuda.get_rng_state_all() if on_gpu else None}
@@ -224,6 +235,9 @@ class Trainer:
         self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"].cpu()
         self.kept_iou_resolution = ckpt.get("kept_iou_resolution", self.cfg.sample_resolution)
         self.history = ckpt["history"]
+        if ckpt.get("grace_model") is not None:  # continue the grace era from its own weights
+            self.model.load_state_dict(ckpt["grace_model"])
+            self.on_grace = True
         # RNG states must be CPU byte tensors, whatever map_location did to them
         torch.set_rng_state(ckpt["rng_torch"].cpu())
         self.gen.set_state(ckpt["rng_batches"].cpu())
@@ -252,10 +266,11 @@ class Trainer:
         cfg, model = self.cfg, self.model
         t0 = time.time()
         tensors, resolution = self.era_tensors()  # before any revive: it may score the kept weights
-        # Era start: every branch ages by one; revive the dead ones and the oldest.
+        # Era start: every branch ages by one; revive the dead ones and the oldest (a grace
+        # era revives nothing: it goes on with the era it was granted to).
         self.ages = [a + 1 for a in self.ages]
         revived, dead = [], []  # without R the first era simply starts from the initial weights
-        if cfg.revive:
+        if cfg.revive and not self.on_grace:
             revived, dead = branches_to_revive(self.ages, self.existence_rate, self.era == 0,
                                                cfg.dead_threshold)
         for i in revived:
@@ -299,14 +314,18 @@ class Trainer:
                                      f"{broken[:3]} are not finite; {self._kept_note()}")
         # Era end: score the reconstruction, keep or revert.
         iou, rate = measure(model, *tensors, cfg.iou_points_per_shape)
-        kept = keep_era(iou, self.kept_iou, cfg.keep_tolerance) or not cfg.revive
-        if kept:
+        grace_era = self.on_grace
+        grace = (cfg.revive_grace and not grace_era and self.era + 1 < cfg.eras  # not the last,
+                 and cfg.is_fine_era(self.era + 1) == cfg.is_fine_era(self.era))  # nor onto a new grid
+        decision = judge_era(iou, self.kept_iou, cfg.keep_tolerance, grace) if cfg.revive else "keep"
+        if decision == "keep":
             self.kept_iou, self.existence_rate = iou, rate
             self.kept_state = {k: v.clone() for k, v in model.state_dict().items()}
-        else:  # load the weights of the last kept era (ages are not rolled back, as the release)
-            model.load_state_dict(self.kept_state)
+        elif decision == "revert":  # load the weights of the last kept era (ages are not rolled
+            model.load_state_dict(self.kept_state)  # back, as the release), undoing a grace era too
+        self.on_grace = decision == "grace"  # "grace": these weights train on in the next era
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
-                  "kept_iou": self.kept_iou, "decision": "keep" if kept else "revert",
+                  "kept_iou": self.kept_iou, "decision": decision, "grace_era": grace_era,
                   "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
                   "gamma": gamma,
                   "revived": revived, "dead": dead, "ages": list(self.ages),
@@ -375,6 +394,10 @@ class Trainer:
                   f"~{left / 60:.1f} min left", flush=True)
             if self.stop_requested:  # Ctrl-C during the era's measure or save: it is whole, stop
                 raise Interrupted(f"stopped by Ctrl-C after era {self.era}")
+        if self.on_grace:  # the budget ended the run before the grace era: score the kept era
+            self.model.load_state_dict(self.kept_state)  # (the checkpoint can still go on with it)
+            print(f"era {self.era}'s grace era did not run: the scores are of the last kept era",
+                  flush=True)
 
 
 @contextlib.contextmanager

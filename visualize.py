@@ -269,10 +269,12 @@ def training_curves(history: list, path: str) -> dict:
     axes[3].set_ylim(0, n_branches + 0.5)
     axes[3].set_ylabel("alive branches")
     axes[3].set_xlabel("step")
-    for r, start in zip(history, starts):
+    undone = [r["decision"] == "revert" or (r["decision"] == "grace" and nxt["decision"] == "revert")
+              for r, nxt in zip(history, history[1:] + history[-1:])]  # a grace era's too
+    for r, start, reverted in zip(history, starts, undone):
         for ax in axes:
             ax.axvline(r["step"], color="0.8", lw=0.8, zorder=0, gid="era end")
-            if r["decision"] == "revert":
+            if reverted:
                 ax.axvspan(start, r["step"], color="tab:red", alpha=0.12, lw=0, zorder=0,
                            gid="reverted")
         if r["revived"]:  # at the foot of the alive panel (alive counts sit near the top)

@@ -309,6 +309,55 @@ def test_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, data, 
     assert torch.equal(a["rng_torch"], b["rng_torch"]) and torch.equal(a["rng_batches"], b["rng_batches"])
 
 
+def scripted_keep_rule(monkeypatch, answers):
+    """Make trainer.keep_era answer `answers` in turn, whatever the IoUs."""
+    answers = iter(answers)
+    monkeypatch.setattr(trainer, "keep_era", lambda iou, kept_iou, tolerance: next(answers))
+
+
+def stopped_after(out, data, era: int, **kw) -> Trainer:
+    """A run of `kw` stopped after `era` eras as Ctrl-C stops one (its checkpoint written)."""
+    t = Trainer(TrainConfig(**{**TINY, **kw}, out=str(out)), *data)
+    run_era = t.run_era
+
+    def run_era_then_maybe_stop():
+        record = run_era()
+        t.stop_requested = t.era == era
+        return record
+    t.run_era = run_era_then_maybe_stop
+    with pytest.raises(trainer.Interrupted):
+        t.fit()
+    return t
+
+
+def test_a_run_resumed_in_its_grace_era_ends_bit_identical(tmp_path, data, monkeypatch):
+    kw = dict(eras=4, iters_per_era=3, revive_grace=True)
+    scripted_keep_rule(monkeypatch, [True, False, True, False])  # keep, grace, keep, revert
+    straight = fit(tmp_path / "straight", data, **kw)
+    assert [r["decision"] for r in straight.history] == ["keep", "grace", "keep", "revert"]
+    scripted_keep_rule(monkeypatch, [True, False])
+    stopped_after(tmp_path / "resumed", data, 2, **kw)  # its checkpoint: in the grace era
+    scripted_keep_rule(monkeypatch, [True, False])
+    resumed = Trainer(TrainConfig(**{**TINY, **kw}, out=str(tmp_path / "resumed")), *data)
+    resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))
+    assert resumed.on_grace
+    resumed.fit()
+    assert_same_weights(straight.model.state_dict(), resumed.model.state_dict())
+    assert without_times(straight.history) == without_times(resumed.history)
+
+
+def test_a_run_that_ends_before_its_grace_era_scores_the_kept_weights(tmp_path, data, monkeypatch,
+                                                                      capsys):
+    kw = dict(eras=4, iters_per_era=3, revive_grace=True)
+    scripted_keep_rule(monkeypatch, [True, False])
+    first = stopped_after(tmp_path, data, 2, **kw)
+    resumed = Trainer(TrainConfig(**{**TINY, **kw, "eras": 2}, out=str(tmp_path)), *data)
+    resumed.resume(str(tmp_path / "checkpoint.pt"))
+    resumed.fit()  # era 2 of 2 is done: no grace era runs
+    assert "grace era did not run" in capsys.readouterr().out
+    assert_same_weights(resumed.model.state_dict(), first.kept_state)
+
+
 def test_same_seed_same_weights_and_miou(tmp_path, data):
     first, second = fit(tmp_path / "a", data), fit(tmp_path / "b", data)
     assert_same_weights(first.model.state_dict(), second.model.state_dict())

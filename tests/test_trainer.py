@@ -12,7 +12,7 @@ import evaluate
 import trainer
 from config import TrainConfig
 from toy_data import make_toy_set
-from trainer import Trainer, branches_to_revive, keep_era
+from trainer import Trainer, branches_to_revive, judge_era, keep_era
 
 TINY = dict(branches=4, hidden=8, encoder_width=2, iters_per_era=2, eras=2, batch_size=4,
             points_per_shape=64, iou_points_per_shape=128, n_train=8, n_test=4, minutes=None)
@@ -54,6 +54,49 @@ def test_keep_rule_with_the_release_tolerance():
     assert keep_era(0.805, 0.81, 1.05)  # 0.195 < 1.05 * 0.19 = 0.1995
     assert not keep_era(0.80, 0.81, 1.05)  # 0.200 > 0.1995
     assert not keep_era(0.805, 0.81, 1.0)  # without tolerance: only a better IoU is kept
+
+
+def test_judge_era_grants_a_grace_era_only_where_keep_era_would_revert():
+    assert judge_era(0.805, 0.81, 1.05, grace=True) == "keep"  # kept: no grace needed
+    assert judge_era(0.80, 0.81, 1.05, grace=True) == "grace"  # 0.200 > 0.1995, but allowed
+    assert judge_era(0.80, 0.81, 1.05, grace=False) == "revert"
+
+
+def test_a_grace_era_revives_nothing_and_its_revert_undoes_both_eras(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data, revive_grace=True, eras=4)
+    t.run_era()
+    kept = {k: v.clone() for k, v in t.model.state_dict().items()}
+    t.kept_iou = 1.0  # no era can beat a perfect reconstruction
+    t.run_era()  # would be reverted: it gets a grace era instead, and keeps its own weights
+    assert t.history[1]["decision"] == "grace" and t.on_grace
+    assert any(not torch.equal(v, kept[k]) for k, v in t.model.state_dict().items())
+    t.run_era()  # the grace era: no revive (not even the oldest), then judged and reverted
+    r = t.history[2]
+    assert r["revived"] == [] and r["grace_era"] and r["decision"] == "revert"
+    for k, v in t.model.state_dict().items():
+        assert torch.equal(v, kept[k]), k  # the weights of era 1, before the graced era
+    t.run_era()  # the last era: reverted without a grace era, since none would follow
+    assert t.history[3]["decision"] == "revert" and t.history[3]["revived"] != []
+
+
+def test_a_grace_era_that_is_kept_keeps_its_own_weights(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data, revive_grace=True, eras=3)
+    t.run_era()
+    t.kept_iou = 1.0
+    t.run_era()
+    t.kept_iou = 0.0  # now any era is kept
+    t.run_era()
+    assert [r["decision"] for r in t.history] == ["keep", "grace", "keep"]
+    for k, v in t.model.state_dict().items():
+        assert torch.equal(v, t.kept_state[k]), k
+
+
+def test_without_revive_grace_an_era_is_reverted_at_once(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data, eras=3)
+    t.run_era()
+    t.kept_iou = 1.0
+    t.run_era()
+    assert t.history[1]["decision"] == "revert" and not t.on_grace
 
 
 def test_era_learning_rate_falls_on_a_half_cosine_to_the_floor():

@@ -90,6 +90,13 @@ def era(k, decision, revived, alive=4):
                 existence_rate=[0.5] * 4, alive=alive)
 
 
+def test_a_grace_era_and_the_era_it_was_granted_to_are_shaded_when_reverted(tmp_path):
+    history = [era(0, "keep", [0, 1, 2, 3]), era(1, "grace", [2]), era(2, "revert", []),
+               era(3, "grace", [1]), era(4, "keep", [])]  # the second grace era was kept
+    marks = vz.training_curves(history, str(tmp_path / "c.png"))
+    assert marks["reverted"] == [1, 2] and marks["reverted_spans"] == [(100, 200), (200, 300)]
+
+
 def test_training_curves_marks_reverts_and_revives(tmp_path):
     history = [era(0, "keep", [0, 1, 2, 3]), era(1, "keep", [2]), era(2, "revert", [1, 3], 3),
                era(3, "keep", [])]
