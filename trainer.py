@@ -209,8 +209,12 @@ class Trainer:
         self.kept_iou: float | None = None
         self.existence_rate = torch.zeros(cfg.branches)
         self.kept_state = None
-        self.on_grace = False  # this era is the grace era of one the keep rule would revert
         self.stop_requested = False  # set by Ctrl-C (stop_on_ctrl_c): stop before the next step
+
+    @property
+    def on_grace(self) -> bool:
+        """Whether the next era is the grace era of the last one (TrainConfig.revive_grace)."""
+        return bool(self.history) and self.history[-1]["decision"] == "grace"
 
     # --- checkpoint of the last kept era, plus what is needed to continue exactly
     def state(self) -> dict:
@@ -235,9 +239,8 @@ class Trainer:
         self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"].cpu()
         self.kept_iou_resolution = ckpt.get("kept_iou_resolution", self.cfg.sample_resolution)
         self.history = ckpt["history"]
-        if ckpt.get("grace_model") is not None:  # continue the grace era from its own weights
+        if self.on_grace:  # continue the grace era from the judged era's own weights
             self.model.load_state_dict(ckpt["grace_model"])
-            self.on_grace = True
         # RNG states must be CPU byte tensors, whatever map_location did to them
         torch.set_rng_state(ckpt["rng_torch"].cpu())
         self.gen.set_state(ckpt["rng_batches"].cpu())
@@ -315,15 +318,15 @@ class Trainer:
         # Era end: score the reconstruction, keep or revert.
         iou, rate = measure(model, *tensors, cfg.iou_points_per_shape)
         grace_era = self.on_grace
-        grace = (cfg.revive_grace and not grace_era and self.era + 1 < cfg.eras  # not the last,
-                 and cfg.is_fine_era(self.era + 1) == cfg.is_fine_era(self.era))  # nor onto a new grid
-        decision = judge_era(iou, self.kept_iou, cfg.keep_tolerance, grace) if cfg.revive else "keep"
+        may_grant = (cfg.revive_grace and not grace_era and self.era + 1 < cfg.eras  # not the last,
+                     and cfg.is_fine_era(self.era + 1) == cfg.is_fine_era(self.era))  # nor to a new grid
+        decision = judge_era(iou, self.kept_iou, cfg.keep_tolerance, may_grant) if cfg.revive else "keep"
         if decision == "keep":
             self.kept_iou, self.existence_rate = iou, rate
             self.kept_state = {k: v.clone() for k, v in model.state_dict().items()}
         elif decision == "revert":  # load the weights of the last kept era (ages are not rolled
             model.load_state_dict(self.kept_state)  # back, as the release), undoing a grace era too
-        self.on_grace = decision == "grace"  # "grace": these weights train on in the next era
+        # "grace": these weights train on in the next era, which is judged instead
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
                   "kept_iou": self.kept_iou, "decision": decision, "grace_era": grace_era,
                   "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
