@@ -317,8 +317,7 @@ class Trainer:
                                      f"{broken[:3]} are not finite; {self._kept_note()}")
         # Era end: score the reconstruction, keep or revert.
         iou, rate = measure(model, *tensors, cfg.iou_points_per_shape)
-        grace_era = self.on_grace
-        may_grant = (cfg.revive_grace and not grace_era and self.era + 1 < cfg.eras  # not the last,
+        may_grant = (cfg.revive_grace and not self.on_grace and self.era + 1 < cfg.eras  # not the last,
                      and cfg.is_fine_era(self.era + 1) == cfg.is_fine_era(self.era))  # nor to a new grid
         decision = judge_era(iou, self.kept_iou, cfg.keep_tolerance, may_grant) if cfg.revive else "keep"
         if decision == "keep":
@@ -328,7 +327,7 @@ class Trainer:
             model.load_state_dict(self.kept_state)  # back, as the release), undoing a grace era too
         # "grace": these weights train on in the next era, which is judged instead
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
-                  "kept_iou": self.kept_iou, "decision": decision, "grace_era": grace_era,
+                  "kept_iou": self.kept_iou, "decision": decision,
                   "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
                   "gamma": gamma,
                   "revived": revived, "dead": dead, "ages": list(self.ages),

@@ -72,7 +72,7 @@ def test_a_grace_era_revives_nothing_and_its_revert_undoes_both_eras(tmp_path, t
     assert any(not torch.equal(v, kept[k]) for k, v in t.model.state_dict().items())
     t.run_era()  # the grace era: no revive (not even the oldest), then judged and reverted
     r = t.history[2]
-    assert r["revived"] == [] and r["grace_era"] and r["decision"] == "revert"
+    assert r["revived"] == [] and r["decision"] == "revert"  # era 2 was its grace era (above)
     for k, v in t.model.state_dict().items():
         assert torch.equal(v, kept[k]), k  # the weights of era 1, before the graced era
     t.run_era()  # the last era: reverted without a grace era, since none would follow
