@@ -231,6 +231,13 @@ class TrainConfig:
     # settled weights, which is what its keep/revert IoU judges. 0.1 trained chairs worse
     # and tables no better (README, "What was tried").
     era_lr_floor: float = 1.0
+    # Not in the paper or the release: with a decay d > 0, an era ends on the exponential
+    # moving average of its weights (trainer.WeightAverage: a <- d a + (1 - d) w after every
+    # step) instead of on its last step's weights; keep-or-revert judges that average and the
+    # next era starts from it. The idea: constant-lr Adam ends an era on noisy weights, and
+    # the average settles them without the smaller steps of era_lr_floor. 0 = off (d = 0
+    # would end on the last weights anyway). See README, "What was tried", for 0.995.
+    weight_average: float = 0.0
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
     # NOTE(official code): keep an era if (1 - IoU) < 1.05 (1 - IoU_kept), i.e. allow 5% more
@@ -302,6 +309,8 @@ class TrainConfig:
                 raise ValueError(f"{option(name)} must be a finite number > 0, got {value}")
         if not 0 < self.era_lr_floor <= 1:  # a fraction of lr
             raise ValueError(f"{option('era_lr_floor')} must be in (0, 1], got {self.era_lr_floor}")
+        if not 0 <= self.weight_average < 1:  # a decay: 1 would never move from the era's start
+            raise ValueError(f"{option('weight_average')} must be in [0, 1), got {self.weight_average}")
         if self.minutes is not None and not self.minutes > 0:
             raise ValueError(f"--minutes must be > 0 (or 'none'), got {self.minutes}")
         if not 0 <= self.dead_threshold <= 1:  # a fraction of shapes

@@ -172,6 +172,28 @@ def era_learning_rate(step_in_era: int, era_length: int, lr: float, floor: float
     return lr * (floor + (1.0 - floor) * (1.0 + math.cos(math.pi * progress)) / 2.0)
 
 
+class WeightAverage:
+    """The exponential moving average of a model's weights over one era (not in the paper;
+    TrainConfig.weight_average), started from the era's first weights w_0:
+
+        a_0 = w_0,   a_k = d a_{k-1} + (1 - d) w_k   after step k
+    """
+
+    def __init__(self, model: DAENet, decay: float):
+        self.decay, self.weights = decay, list(model.parameters())
+        self.average = [w.detach().clone() for w in self.weights]
+
+    @torch.no_grad()
+    def update(self) -> None:
+        for a, w in zip(self.average, self.weights):
+            a.lerp_(w, 1.0 - self.decay)  # a + (1 - d) (w - a) = d a + (1 - d) w
+
+    @torch.no_grad()
+    def load_into_model(self) -> None:
+        for a, w in zip(self.average, self.weights):
+            w.copy_(a)
+
+
 def step_precision(cfg: TrainConfig):
     """The forward pass of a training step: bfloat16 autocast with `bf16`, else float32."""
     if not cfg.bf16:
@@ -282,6 +304,7 @@ class Trainer:
         optimizer = new_optimizer(model, cfg.lr)  # a fresh Adam per era (release)
         gamma = cfg.era_gamma(self.era)  # cfg.gamma, or cfg.late_gamma in the late eras
         sums: dict[str, float] = {}  # per term of Eq. 6 (and the affine term when A_i exists)
+        average = WeightAverage(model, cfg.weight_average) if cfg.weight_average else None
         for k in range(cfg.iters_per_era):
             if self.stop_requested:  # Ctrl-C: abandon the era, its checkpoint is never written
                 raise Interrupted(f"stopped by Ctrl-C before step {k + 1} of era {self.era + 1}")
@@ -305,12 +328,16 @@ class Trainer:
                 for group in optimizer.param_groups:
                     group["lr"] = era_learning_rate(k, cfg.iters_per_era, cfg.lr, cfg.era_lr_floor)
             optimizer.step()
+            if average is not None:
+                average.update()
             self.step += 1
             for name, value in [("loss", loss_value), *terms.items()]:
                 sums[name] = sums.get(name, 0.0) + value
             if cfg.log_every and self.step % cfg.log_every == 0:
                 print(f"  step {self.step}: loss {loss_value:.5f}", flush=True)
         losses = {name: value / cfg.iters_per_era for name, value in sums.items()}
+        if average is not None:  # the era ends on its average weights (weight_average)
+            average.load_into_model()
         broken = [name for name, v in model.state_dict().items() if not torch.isfinite(v).all()]
         if broken:  # the last step's update overflowed: never keep (or save) such weights
             raise FloatingPointError(f"era {self.era + 1}: after its last step the weights "

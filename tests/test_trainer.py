@@ -122,6 +122,43 @@ def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_keeps_it_consta
         TrainConfig(era_lr_floor=0.0).validate()
 
 
+def test_the_weight_average_follows_its_recursion_worked_out_by_hand():
+    w = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        w.weight.fill_(0.0)
+    average = trainer.WeightAverage(w, decay=0.75)  # a_0 = w_0 = 0
+    for value in (1.0, 2.0):  # a_1 = 0.75 * 0 + 0.25 * 1 = 0.25; a_2 = 0.75 * 0.25 + 0.25 * 2 = 0.6875
+        with torch.no_grad():
+            w.weight.fill_(value)
+        average.update()
+    assert w.weight.item() == 2.0  # updating the average leaves the weights alone
+    average.load_into_model()
+    assert w.weight.item() == 0.6875
+
+
+def test_an_era_with_weight_average_ends_on_the_average_of_its_steps(tmp_path, tiny_data, monkeypatch):
+    seen, original = [], torch.optim.Adam.step
+    def spy(self, *a, **kw):  # the weights before the era's first step, then after every step
+        params = [p for group in self.param_groups for p in group["params"]]
+        if not seen:
+            seen.append([p.detach().clone() for p in params])
+        result = original(self, *a, **kw)
+        seen.append([p.detach().clone() for p in params])
+        return result
+    monkeypatch.setattr(torch.optim.Adam, "step", spy)
+    t = tiny_trainer(tmp_path, tiny_data, iters_per_era=3, weight_average=0.6)
+    t.run_era()
+    average = seen[0]
+    for after_step in seen[1:]:  # a_k = 0.6 a_{k-1} + 0.4 w_k
+        average = [0.6 * a + 0.4 * w for a, w in zip(average, after_step)]
+    ended = list(t.model.parameters())
+    assert len(seen) == 4 and t.history[-1]["decision"] == "keep"
+    assert all(torch.allclose(e, a, atol=1e-6) for e, a in zip(ended, average))
+    assert not all(torch.equal(e, w) for e, w in zip(ended, seen[-1]))  # not the last step's weights
+    kept = [t.kept_state[name] for name, _ in t.model.named_parameters()]
+    assert all(torch.equal(k, e) for k, e in zip(kept, ended))  # the average is what the era kept
+
+
 class FixedOccupancy(torch.nn.Module):
     """Stands in for DAENet in `measure`: O_max(p) is the point's x + 0.5 and P_i is the shape's
     first voxel, so the IoU and the existence rates can be worked out by hand."""
@@ -287,6 +324,8 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     (["--category", "spaceship"], "unknown toy category"),
     (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre', 'fraction', 'grown']"),
     (["--era-lr-floor", "1.5"], "--era-lr-floor must be in (0, 1]"),
+    (["--weight-average", "1"], "--weight-average must be in [0, 1)"),
+    (["--weight-average", "-0.5"], "--weight-average must be in [0, 1)"),
     (["--fine-from-era", "2", "--fine-resolution", "16"], "--fine-resolution must be finer than --sample-resolution 16"),
     (["--fine-resolution", "48"], "--fine-resolution must be 16, 32 or 64"),
     (["--fine-from-era", "-1"], "--fine-from-era must be >= 0"),
