@@ -294,11 +294,13 @@ def without_times(history):
     return [{k: v for k, v in r.items() if k not in ("seconds", "elapsed_s")} for r in history]
 
 
-@pytest.mark.parametrize("fine_from_era", [0, 2])  # 2: resumed after the first era on the 32^3 points
-def test_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, data, fine_from_era):
-    straight = fit(tmp_path / "straight", data, eras=4, iters_per_era=3, fine_from_era=fine_from_era)
-    fit(tmp_path / "resumed", data, eras=2, iters_per_era=3, fine_from_era=fine_from_era)
-    resumed = Trainer(TrainConfig(**{**TINY, "eras": 4, "iters_per_era": 3}, fine_from_era=fine_from_era,
+@pytest.mark.parametrize("kw", [dict(fine_from_era=0),
+                                dict(fine_from_era=2),  # resumed after the first era on the 32^3 points
+                                dict(weight_average=0.9)])  # eras that end on their average weights
+def test_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, data, kw):
+    straight = fit(tmp_path / "straight", data, eras=4, iters_per_era=3, **kw)
+    fit(tmp_path / "resumed", data, eras=2, iters_per_era=3, **kw)
+    resumed = Trainer(TrainConfig(**{**TINY, "eras": 4, "iters_per_era": 3}, **kw,
                                   out=str(tmp_path / "resumed")), *data)
     resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))
     resumed.fit()
