@@ -236,7 +236,8 @@ class TrainConfig:
     # step) instead of on its last step's weights; keep-or-revert judges that average and the
     # next era starts from it. The idea: constant-lr Adam ends an era on noisy weights, and
     # the average settles them without the smaller steps of era_lr_floor. 0 = off (d = 0
-    # would end on the last weights anyway). See README, "What was tried", for 0.995.
+    # would end on the last weights anyway). 0.995 (about an era's last 200 steps) settled the
+    # chairs' reconstruction but lowered the table and lamp means (README, "What was tried").
     weight_average: float = 0.0
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
