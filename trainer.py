@@ -339,9 +339,11 @@ class Trainer:
         if average is not None:  # the era ends on its average weights (weight_average)
             average.load_into_model()
         broken = [name for name, v in model.state_dict().items() if not torch.isfinite(v).all()]
-        if broken:  # the last step's update overflowed: never keep (or save) such weights
-            raise FloatingPointError(f"era {self.era + 1}: after its last step the weights "
-                                     f"{broken[:3]} are not finite; {self._kept_note()}")
+        if broken:  # a step's update overflowed: never keep (or save) such weights
+            which = ("its averaged weights (--weight-average)" if average is not None
+                     else "after its last step the weights")
+            raise FloatingPointError(f"era {self.era + 1}: {which} {broken[:3]} are not finite; "
+                                     f"{self._kept_note()}")
         # Era end: score the reconstruction, keep or revert.
         iou, rate = measure(model, *tensors, cfg.iou_points_per_shape)
         may_grant = (cfg.revive_grace and not self.on_grace and self.era + 1 < cfg.eras  # not the last,

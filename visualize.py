@@ -269,8 +269,12 @@ def training_curves(history: list, path: str) -> dict:
     axes[3].set_ylim(0, n_branches + 0.5)
     axes[3].set_ylabel("alive branches")
     axes[3].set_xlabel("step")
-    undone = [r["decision"] == "revert" or (r["decision"] == "grace" and nxt["decision"] == "revert")
-              for r, nxt in zip(history, history[1:] + history[-1:])]  # a grace era's too
+    # Undone: a reverted era, a grace era's era when its grace era is reverted, and a grace
+    # era that ends the history (the run stopped before its grace era and ended on the kept
+    # weights, trainer.Trainer.fit).
+    after = [r["decision"] for r in history[1:]] + ["revert"]
+    undone = [r["decision"] == "revert" or (r["decision"] == "grace" and nxt == "revert")
+              for r, nxt in zip(history, after)]
     for r, start, reverted in zip(history, starts, undone):
         for ax in axes:
             ax.axvline(r["step"], color="0.8", lw=0.8, zorder=0, gid="era end")

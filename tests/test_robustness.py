@@ -411,10 +411,12 @@ def test_nan_loss_stops_naming_era_step_and_term_and_keeps_the_checkpoint(run_di
     assert not [f for f in os.listdir(tmp_path) if ".tmp" in f]
 
 
-def test_nan_weights_at_era_end_are_never_kept(tmp_path, data, monkeypatch):
-    t = Trainer(TrainConfig(**TINY, out=str(tmp_path)), *data)
+@pytest.mark.parametrize("average, which", [(0.0, "after its last step the weights"),
+                                             (0.5, "its averaged weights \\(--weight-average\\)")])
+def test_nan_weights_at_era_end_are_never_kept(tmp_path, data, monkeypatch, average, which):
+    t = Trainer(TrainConfig(**TINY, out=str(tmp_path), weight_average=average), *data)
     poison_total_loss(monkeypatch, at_call=2, weights_of=lambda: t.model)  # era 1's last step
-    with pytest.raises(FloatingPointError, match=r"era 1: after its last step the weights "
+    with pytest.raises(FloatingPointError, match=rf"era 1: {which} "
                                                  r"\['branches.template.biases.0'\] are not finite"):
         t.fit()
     assert not os.path.exists(tmp_path / "checkpoint.pt")
