@@ -136,7 +136,9 @@ class TrainConfig:
     # "Results"); a larger set only costs data time (about 12 s) and the era-end measure.
     n_train: int = 1024
     n_test: int = 100  # held-out shapes that carry part labels, for the test mIoU
-    voxel_resolution: int = 16  # encoder input R; paper: 64. 16 trains best per CPU minute (FINDINGS.md)
+    # encoder input R; paper: 64. 16 trains best per CPU minute (FINDINGS.md); 32, with the
+    # query points still on the 16^3 grid, trained chairs worse (README, "What was tried")
+    voxel_resolution: int = 16
     sample_resolution: int = 16  # grid the query points come from; paper release: 32 or 64
     points_per_shape: int = 512  # query points per shape per step; paper release: 2,048 at 32^3
     # Coarse to fine (not in the paper): from this era on (1-based; 0 = never) the training
