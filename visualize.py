@@ -269,9 +269,9 @@ def training_curves(history: list, path: str) -> dict:
     axes[3].set_ylim(0, n_branches + 0.5)
     axes[3].set_ylabel("alive branches")
     axes[3].set_xlabel("step")
-    # Undone: a reverted era, a grace era's era when its grace era is reverted, and a grace
-    # era that ends the history (the run stopped before its grace era and ended on the kept
-    # weights, trainer.Trainer.fit).
+    # Undone: a reverted era, and an era judged "grace" whose grace era was reverted or never
+    # ran (the history ends on it: the budget stopped the run first, and trainer.Trainer.fit
+    # ended it on the kept weights).
     after = [r["decision"] for r in history[1:]] + ["revert"]
     undone = [r["decision"] == "revert" or (r["decision"] == "grace" and nxt == "revert")
               for r, nxt in zip(history, after)]

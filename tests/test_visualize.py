@@ -97,8 +97,8 @@ def test_a_grace_era_and_the_era_it_was_granted_to_are_shaded_when_reverted(tmp_
     assert marks["reverted"] == [1, 2] and marks["reverted_spans"] == [(100, 200), (200, 300)]
 
 
-def test_a_grace_era_that_ends_the_run_is_shaded_since_its_weights_were_not_kept(tmp_path):
-    # the budget stopped the run before the grace era: trainer.fit scores the kept weights
+def test_an_era_whose_grace_era_never_ran_is_shaded_since_its_weights_were_not_kept(tmp_path):
+    # the budget stopped the run before the grace era: Trainer.fit scores the kept weights
     history = [era(0, "keep", [0, 1, 2, 3]), era(1, "keep", [2]), era(2, "grace", [1])]
     marks = vz.training_curves(history, str(tmp_path / "c.png"))
     assert marks["reverted"] == [2] and marks["reverted_spans"] == [(200, 300)]
