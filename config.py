@@ -102,21 +102,19 @@ def from_era_on(start: int, era: int) -> bool:
 
 # "Typically, different shape categories require different gamma values to achieve
 #  desirable segmentation quality, therefore tuning gamma is often necessary." (Section 3.2)
-# The toy categories' own choices, for the TrainConfig fields left None. Chairs, since
-# session 23: every era ends on the average of its weights (weight_average 0.995), and from
-# era 9 on L_sparse weighs 25 times the default gamma (0.05), which pushes down the
-# existence of the arms on armless chairs once the parts have formed. Over 3 seeds in
-# bfloat16 this gave the chair its best mean and smallest spread, 0.889 +- 0.002 against
-# 0.877 +- 0.014 for session 15's late gamma of 0.02 alone (README, "What was tried",
-# sessions 15, 21 and 22). On tables and lamps the weight average lowered the means
-# (-0.022, -0.045; session 21), and so did a late gamma (0.01: -0.007, -0.016, session 13;
-# 0.05 on tables: -0.011, session 17), so they keep one gamma and their last weights.
+# The toy categories' own choices, for the TrainConfig fields left None. Chairs: ten times
+# the default gamma from era 9 on (the paper's largest gamma, 0.02), which pushes down the
+# existence of the arms on armless chairs once the parts have formed. Continued from the
+# same era-8 runs, 3 seeds in bfloat16 and 3 in float32, it lifted the chair's mean by
+# 0.016 and 0.028 (5 of the 6 seeds; README, "What was tried", sessions 14 and 15; the
+# main job's own draw, seed 0 on 2 threads, fell by 0.012: Quick start). On
+# tables and lamps a late gamma of 0.01 lowered the means (-0.007, -0.016; session 13), so
+# they keep one gamma throughout.
 LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
 CATEGORY_SETTINGS: dict[str, dict] = {
-    "chair": dict(late_gamma_from_era=9, late_gamma=0.05, weight_average=0.995),
+    "chair": dict(late_gamma_from_era=9, late_gamma=0.02),
 }
-# tables, lamps, the paper's data
-NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA, weight_average=0.0)
+NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA)  # tables, lamps, the paper's data
 
 
 def category_settings(category: str | None) -> dict:
@@ -242,9 +240,7 @@ class TrainConfig:
     # the average settles them without the smaller steps of era_lr_floor. 0 = off (d = 0
     # would end on the last weights anyway). 0.995 (about an era's last 200 steps) settled the
     # chairs' reconstruction but lowered the table and lamp means (README, "What was tried").
-    # None (the default) = the toy category's choice, CATEGORY_SETTINGS: 0.995 for chairs,
-    # off for the rest and for the paper's data.
-    weight_average: float | None = None
+    weight_average: float = 0.0
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
     # NOTE(official code): keep an era if (1 - IoU) < 1.05 (1 - IoU_kept), i.e. allow 5% more
@@ -351,8 +347,7 @@ class TrainConfig:
 
 
 # What a run whose config.json (or checkpoint) predates a field did, where that differs from
-# the field's default now: such runs trained in float32, with one gamma throughout, and
-# ended each era on its last weights.
+# the field's default now: such runs trained in float32, with one gamma throughout.
 BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.

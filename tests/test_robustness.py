@@ -529,13 +529,3 @@ def test_a_chair_checkpoint_from_before_the_late_gamma_reads_as_one_gamma(run_di
     torch.save(ckpt, tmp_path / "old.pt")
     cfg = load_checkpoint(str(tmp_path / "old.pt"))[1]
     assert (cfg.late_gamma_from_era, cfg.late_gamma) == (0, 0.01)
-
-
-def test_a_chair_checkpoint_from_before_the_weight_average_reads_as_its_last_weights(run_dir, tmp_path):
-    """Runs saved before session 21 ended every era on its last weights; the chair's own
-    weight average (config.CATEGORY_SETTINGS, since session 23) must not be read into them."""
-    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    assert ckpt["config"]["category"] == "chair"
-    del ckpt["config"]["weight_average"]
-    torch.save(ckpt, tmp_path / "old.pt")
-    assert load_checkpoint(str(tmp_path / "old.pt"))[1].weight_average == 0.0

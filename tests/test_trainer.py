@@ -467,11 +467,11 @@ def test_late_gamma_takes_over_from_its_era_on():
 
 
 def test_each_toy_category_chooses_its_own_late_gamma():
-    """Section 3.2: gamma is chosen per category. The chair's own choice: 0.05 from era 9 on;
+    """Section 3.2: gamma is chosen per category. The chair's own choice: 0.02 from era 9 on;
     the table, the lamp and the paper's data keep one gamma; a value given always wins."""
     def gammas(cfg):
         return [cfg.era_gamma(e) for e in (0, 7, 8, 10)]  # eras 1, 8, 9 and 11
-    assert gammas(TrainConfig()) == gammas(TrainConfig(category="chair")) == [0.002, 0.002, 0.05, 0.05]
+    assert gammas(TrainConfig()) == gammas(TrainConfig(category="chair")) == [0.002, 0.002, 0.02, 0.02]
     for other in [TrainConfig(category="table"), TrainConfig(category="lamp"),
                   TrainConfig(data=__file__)]:  # data: the paper's files, whatever the category
         assert (other.late_gamma_from_era, other.late_gamma) == (0, config.LATE_GAMMA)
@@ -479,42 +479,12 @@ def test_each_toy_category_chooses_its_own_late_gamma():
     assert gammas(TrainConfig(late_gamma_from_era=0)) == [0.002] * 4
     assert gammas(TrainConfig(category="table", late_gamma_from_era=9)) == [0.002, 0.002, 0.01, 0.01]
     # the command line: the same choices, and an option given wins over the category's
-    assert gammas(config.parse_args([])[0]) == [0.002, 0.002, 0.05, 0.05]
+    assert gammas(config.parse_args([])[0]) == [0.002, 0.002, 0.02, 0.02]
     assert gammas(config.parse_args(["--category", "table"])[0]) == [0.002] * 4
     assert gammas(config.parse_args(["--late-gamma-from-era", "0"])[0]) == [0.002] * 4
-    assert gammas(config.parse_args(["--late-gamma", "0.02"])[0]) == [0.002, 0.002, 0.02, 0.02]
+    assert gammas(config.parse_args(["--late-gamma", "0.05"])[0]) == [0.002, 0.002, 0.05, 0.05]
     assert gammas(config.parse_args(["--category", "lamp", "--late-gamma-from-era", "8"])[0]) == \
         [0.002, 0.01, 0.01, 0.01]
-
-
-def test_only_the_chair_ends_its_eras_on_the_average_of_their_weights():
-    """The chair's own weight average (config.CATEGORY_SETTINGS): 0.995; the table, the lamp
-    and the paper's data end each era on its last weights; a value given always wins."""
-    assert TrainConfig().weight_average == TrainConfig(category="chair").weight_average == 0.995
-    for other in [TrainConfig(category="table"), TrainConfig(category="lamp"), TrainConfig(data=__file__)]:
-        assert other.weight_average == 0.0
-    assert TrainConfig(weight_average=0.0).weight_average == 0.0
-    assert TrainConfig(category="lamp", weight_average=0.9).weight_average == 0.9
-    assert config.parse_args([])[0].weight_average == 0.995
-    assert config.parse_args(["--category", "table"])[0].weight_average == 0.0
-    assert config.parse_args(["--weight-average", "0"])[0].weight_average == 0.0
-    assert config.parse_args(["--category", "table", "--weight-average", "0.99"])[0].weight_average == 0.99
-
-
-def test_the_chairs_own_settings_train_as_the_same_options_given_by_hand(tmp_path, tiny_data):
-    """Filling the chair's fields from CATEGORY_SETTINGS trains exactly as giving them as
-    options does, and differently from turning them off (so the choice takes effect)."""
-    own = config.CATEGORY_SETTINGS["chair"]
-    states = {}
-    for name, extra in [("own", {}), ("by_hand", dict(own)),
-                        ("off", dict(config.NO_CATEGORY_SETTINGS))]:
-        t = tiny_trainer(tmp_path / name, tiny_data, seed=0, **extra)
-        assert t.cfg.category == "chair"
-        t.run_era()
-        states[name] = t.model.state_dict()
-    for k, v in states["own"].items():
-        assert torch.equal(v, states["by_hand"][k]), k
-    assert any(not torch.equal(v, states["off"][k]) for k, v in states["own"].items())
 
 
 def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
