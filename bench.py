@@ -3,7 +3,8 @@ for 8 hours on a V100; this file says what a CPU does with the same network).
 
 Measures, in one run, and prints a table (and `--json FILE`):
 
-- the machine's dense matmul peak (a large square `torch.matmul`), GFLOP/s;
+- the machine's dense matmul peak (a large square `torch.matmul`), GFLOP/s, in float32 and,
+  on a CPU with native bfloat16 (`config.cpu_has_native_bf16`), in bfloat16;
 - for the toy configuration (trainer.py's defaults) and the paper's (N = 16, batch 16,
   8,192 points, 64^3 input, width 64): training steps per second (forward, backward,
   Adam), point-branch evaluations per second, and the step's floating-point work counted by
@@ -49,7 +50,7 @@ from torch.utils._pytree import tree_flatten
 from torch.utils.flop_counter import FlopCounterMode
 
 from branches import DEFORMER_SLOPE, DAENet
-from config import PAPER_SETTINGS, TrainConfig, fast_cpu_settings
+from config import PAPER_SETTINGS, TrainConfig, cpu_has_native_bf16, fast_cpu_settings
 from losses import total_loss
 from trainer import new_optimizer, step_precision
 
@@ -409,6 +410,12 @@ def default_run(out_dir: str) -> dict:
             "final_test_miou": history[-1].get("test_miou")}
 
 
+def step_peak(cfg: TrainConfig, peak: float, peak_bf16: float | None) -> float:
+    """The peak a step of `cfg` is measured against: the bfloat16 one for a bfloat16 step where
+    the CPU has native bfloat16 (`peak_bf16` not None), else the float32 one."""
+    return peak_bf16 if cfg.bf16 and peak_bf16 is not None else peak
+
+
 def other_precision(name: str, cfg: TrainConfig) -> str:
     """The entry name of configuration `name` in the precision it does not default to."""
     return f"{name}_{'fp32' if cfg.bf16 else 'bf16'}"
@@ -424,22 +431,26 @@ def main(argv=None) -> int:
     fast_cpu_settings()  # as trainer.py does
     repeats = 3 if args.quick else 10
     peak = matmul_peak_gflops()
-    peak_bf16 = matmul_peak_gflops(dtype=torch.bfloat16)  # AMX / AVX512-BF16 where the CPU has it
+    # AMX / AVX512-BF16 where the CPU has them. Without them a bfloat16 matmul is emulated, and
+    # the large square one is no peak at all (0.3 GFLOP/s, a minute long, on session 25's AVX2
+    # CPU, while the toy's smaller bfloat16 matmuls ran at 1.7): no bfloat16 peak is measured.
+    peak_bf16 = matmul_peak_gflops(dtype=torch.bfloat16) if cpu_has_native_bf16() else None
     toy = TrainConfig()
     paper = paper_config()
-    print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s "
-          f"(bfloat16: {peak_bf16:.1f})", flush=True)
+    print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s (bfloat16: "
+          + (f"{peak_bf16:.1f})" if peak_bf16 else "no native bfloat16, emulated; its steps are "
+             "measured against the float32 peak)"), flush=True)
     results = {"threads": torch.get_num_threads(), "matmul_peak_gflops": peak,
                "matmul_peak_gflops_bf16": peak_bf16}
     # Each configuration in both precisions (trainer.py --bf16 / --no-bf16); a bf16 step's
-    # fraction is of the bf16 peak, with its fraction of the float32 peak beside it.
+    # fraction is of the bf16 peak (where there is one), with its fraction of the float32 peak beside it.
     runs = [run for name, cfg in (("toy", toy), ("paper", paper)) for run in
             ((name, cfg), (other_precision(name, cfg), replace(cfg, bf16=not cfg.bf16)))]
     if args.quick:  # the paper's step takes seconds: only its default precision
         results[runs.pop()[0]] = None
     for name, cfg in runs:
         slow = name.startswith("paper")  # seconds a step: one timed step after the counted one
-        r = measure_config(cfg, peak_bf16 if cfg.bf16 else peak, 1 if slow else repeats,
+        r = measure_config(cfg, step_peak(cfg, peak, peak_bf16), 1 if slow else repeats,
                            with_loop=name == "toy", warmup=0 if slow else 2)
         r["fp32_peak_fraction"] = r["gflops"] / peak
         faults = r["minor_page_faults_per_step"]
@@ -449,7 +460,7 @@ def main(argv=None) -> int:
               f"{r['step_ms']:.1f} ms/step, "
               f"{r['steps_per_s']:.2f} steps/s, {r['gflop_per_step']:.2f} GFLOP/step, "
               f"{r['gflops']:.1f} GFLOP/s = {100 * r['peak_fraction']:.1f}% of "
-              f"{'the bf16' if cfg.bf16 else 'the'} peak, "
+              f"{'the bf16' if cfg.bf16 and peak_bf16 else 'the'} peak, "
               f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s"
               + ("" if faults is None else f", {faults:.0f} page faults/step"), flush=True)
     results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
@@ -476,7 +487,7 @@ def main(argv=None) -> int:
             print_profile("paper", p)
         results["copy_bandwidth_gbs"] = bandwidth = copy_bandwidth_gbs()
         for name, cfg in runs[:1] + ([] if args.quick else runs[2:3]):  # default precisions
-            top = peak_bf16 if cfg.bf16 else peak
+            top = step_peak(cfg, peak, peak_bf16)
             results[f"{name}_roofline"] = r = roofline(cfg, results[name]["gflop_per_step"],
                                                        results[f"{name}_profile"], top, bandwidth)
             print_roofline(name, r, top, bandwidth)

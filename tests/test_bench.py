@@ -5,7 +5,7 @@ import platform
 import pytest
 
 import bench
-from config import PAPER_SETTINGS, TrainConfig
+from config import PAPER_SETTINGS, TrainConfig, cpu_has_native_bf16
 
 
 def huge_pages_can_be_asked_for() -> bool:
@@ -26,7 +26,11 @@ def test_quick_bench_writes_every_entry(tmp_path):
     out = tmp_path / "bench.json"
     assert bench.main(["--quick", "--profile", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
-    assert r["matmul_peak_gflops"] > 0 and r["matmul_peak_gflops_bf16"] > 0
+    assert r["matmul_peak_gflops"] > 0
+    if cpu_has_native_bf16():
+        assert r["matmul_peak_gflops_bf16"] > 0
+    else:  # emulated bfloat16 has no peak worth the name: its steps are measured against float32's
+        assert r["matmul_peak_gflops_bf16"] is None
     toy, paper = TrainConfig(), TrainConfig(**PAPER_SETTINGS)
     assert not paper.bf16 and bench.other_precision("paper", paper) == "paper_bf16"
     assert r["paper_bf16"] is None  # slow: skipped with --quick
@@ -51,6 +55,13 @@ def test_quick_bench_writes_every_entry(tmp_path):
     assert r["copy_bandwidth_gbs"] > 0 and "paper_roofline" not in r  # the paper's: full run only
     assert roof["gflop_per_step"] == pytest.approx(r["toy"]["gflop_per_step"])
     assert roof["mb_per_step"] > 0 and roof["matmul_ms"] > 0 and 0 < roof["matmul_only_peak_fraction"]
+
+
+def test_a_bf16_step_is_measured_against_the_bf16_peak_only_where_there_is_one():
+    fp32, bf16 = TrainConfig(bf16=False), TrainConfig(bf16=True)
+    assert bench.step_peak(bf16, 90.0, 400.0) == 400.0
+    assert bench.step_peak(bf16, 90.0, None) == 90.0  # no native bfloat16 (session 25's AVX2 CPU)
+    assert bench.step_peak(fp32, 90.0, 400.0) == 90.0
 
 
 def tiny_config() -> TrainConfig:
