@@ -16,7 +16,8 @@ Measures, in one run, and prints a table (and `--json FILE`):
   activations come from the kernel every step, and 2 MB pages fault 512 times less often
   than 4 KB ones;
 - the batched branches (one batched matmul per layer, `branches.py`) against a plain
-  per-branch Python loop on the same weights, as a ratio of step times;
+  per-branch Python loop on the same weights, as a ratio of step times; and the branch layers
+  as `branches.layer`'s oriented products against one plain `torch.baddbmm` each;
 - (not with `--quick`) the peak resident memory and the time to reach test mIoU 0.90 of the
   default run, `python trainer.py`, read from its `history.json` (`test_miou` per era);
 - with `--profile`, where the toy step's time goes (and, without `--quick`, the paper
@@ -40,6 +41,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import replace
 
 import torch
@@ -49,6 +51,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 from torch.utils.flop_counter import FlopCounterMode
 
+import branches
 from branches import DEFORMER_SLOPE, DAENet
 from config import PAPER_SETTINGS, TrainConfig, cpu_has_native_bf16, fast_cpu_settings
 from losses import total_loss
@@ -259,7 +262,23 @@ def measure_config(cfg: TrainConfig, peak: float, repeats: int, with_loop: bool,
         loop_seconds = best_seconds(step_fn(cfg, model, batch, loop=True), repeats, warmup=2)
         result["loop_step_ms"] = 1000 * loop_seconds
         result["batched_vs_loop"] = loop_seconds / seconds
+        with plain_layers():  # the same step with every branch layer one torch.baddbmm
+            plain_seconds = best_seconds(step, repeats, warmup=2)
+        result["plain_layers_step_ms"] = 1000 * plain_seconds
+        result["oriented_vs_plain"] = plain_seconds / seconds
     return result
+
+
+@contextmanager
+def plain_layers():
+    """Every branch layer as one plain torch.baddbmm, as before session 25 (and as bfloat16
+    steps still are), instead of `branches.layer`'s oriented products; undone on exit."""
+    oriented = branches.layer
+    branches.layer = lambda bias, x, w: torch.baddbmm(bias, x, w)
+    try:
+        yield
+    finally:
+        branches.layer = oriented
 
 
 # The kinds of operator a step's time is summed into (`profile_step`), by aten name. The
@@ -478,6 +497,10 @@ def main(argv=None) -> int:
               f"{huge['minor_page_faults_per_step']:.0f} page faults/step")
     print(f"batched branches vs a per-branch loop: {results['batched_vs_loop']:.2f}x faster "
           f"({results['toy']['loop_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} ms/step)")
+    results["oriented_vs_plain"] = results["toy"]["oriented_vs_plain"]
+    print(f"branch layers as oriented products vs plain baddbmm: {results['oriented_vs_plain']:.2f}x "
+          f"faster ({results['toy']['plain_layers_step_ms']:.1f} vs {results['toy']['step_ms']:.1f} "
+          f"ms/step" + ("; a bfloat16 step keeps baddbmm, so both are the same code)" if toy.bf16 else ")"))
     if args.profile:  # both precisions of the toy step; the paper's (seconds a step) without --quick
         for name, cfg in runs[:2]:
             results[f"{name}_profile"] = p = profile_step(cfg)

@@ -55,6 +55,56 @@ TEMPLATE_LAST_INIT = -math.sqrt(3.14 * 4 / RELEASE_HIDDEN)
 TEMPLATE_LATENT_INIT = 0.0
 
 
+# ----------------------------------------------------------------------------- batched products
+# Every layer of every branch is one batched product `bias + x @ W` (N, M, in) @ (N, in, out),
+# and its backward two more. The math is the same in whatever order a product is computed, but
+# the CPU's batched matmul is not equally fast at every shape: on session 25's AMD EPYC (AVX2,
+# float32 steps) a product whose result has very few columns (the last layers' 1 and 3 outputs,
+# the gradient of the 3 input coordinates, the weight gradients of those layers) or whose inner
+# dimension is 1 (the gradient flowing back from the 1-wide template output) was several times
+# slower than the same numbers computed transposed, C^T = B^T A^T, or as a broadcast multiply
+# (README, "Speed and memory", for what it does to a whole step). So a float32 step on the CPU
+# takes `_Layer`; bfloat16 steps (autocast) and GPUs keep plain torch.baddbmm, so bfloat16 runs
+# train bit-identically to those of sessions 1-24.
+NARROW = 4  # a product whose result has fewer columns than this (and more rows) is computed transposed
+
+
+def batched_product(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """[bias +] a @ b for (N, m, k) @ (N, k, n), bias (N, 1, n), in the orientation the CPU's
+    batched matmul is fast at."""
+    if a.shape[2] == 1:  # an outer product: a broadcast multiply, no matmul at all
+        return a * b if bias is None else torch.addcmul(bias, a, b)
+    if b.shape[2] < NARROW and a.shape[1] > b.shape[2]:  # few columns: C = (B^T A^T)^T
+        a, b = b.transpose(1, 2), a.transpose(1, 2)
+        c = torch.bmm(a, b) if bias is None else torch.baddbmm(bias.transpose(1, 2), a, b)
+        return c.transpose(1, 2)
+    return torch.bmm(a, b) if bias is None else torch.baddbmm(bias, a, b)
+
+
+class _Layer(torch.autograd.Function):
+    """bias + x @ w with its forward and backward products from `batched_product`."""
+
+    @staticmethod
+    def forward(ctx, bias, x, w):
+        ctx.save_for_backward(x, w)
+        return batched_product(x, w, bias).contiguous()  # fresh: the caller may act in place
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, w = ctx.saved_tensors
+        grad_bias = grad.sum(dim=1, keepdim=True) if ctx.needs_input_grad[0] else None
+        grad_x = batched_product(grad, w.transpose(1, 2)) if ctx.needs_input_grad[1] else None
+        grad_w = batched_product(x.transpose(1, 2), grad) if ctx.needs_input_grad[2] else None
+        return grad_bias, grad_x, grad_w
+
+
+def layer(bias: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """bias (N, 1, out) + x (N, M, in) @ w (N, in, out) -> (N, M, out), one layer of N MLPs."""
+    if x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled("cpu"):
+        return _Layer.apply(bias, x, w)
+    return torch.baddbmm(bias, x, w)  # bfloat16 steps and GPUs: as in sessions 1-24
+
+
 @dataclass
 class BranchOutput:
     """Everything the losses and the evaluation need from one forward pass."""
@@ -70,7 +120,7 @@ class BranchOutput:
 
 
 class BranchMLP(nn.Module):
-    """N independent MLPs evaluated together, one batched matmul (torch.baddbmm) per layer.
+    """N independent MLPs evaluated together, one batched product (`layer`) per layer.
 
     Layer k of branch i computes h <- act(h W_k[i] + b_k[i]); W_k has shape (N, in, out).
     """
@@ -92,9 +142,9 @@ class BranchMLP(nn.Module):
             if k == 0 and shape_bias is not None:
                 x = self.first_layer_with_shape_bias(x, w, b, shape_bias)  # (N*B, P, out_0)
             else:
-                x = torch.baddbmm(b.unsqueeze(1), x, w)  # (N, M, out_k)
+                x = layer(b.unsqueeze(1), x, w)  # (N, M, out_k)
             # In place: x is a fresh tensor (not a view: an in-place op on a view makes
-            # autograd copy the whole gradient) that baddbmm's backward does not need, so the
+            # autograd copy the whole gradient) that the layer's backward does not need, so the
             # activation reuses its memory instead of allocating another (N, M, H) tensor per
             # layer (a step is memory-bound there).
             if k < last:
@@ -104,14 +154,14 @@ class BranchMLP(nn.Module):
 
     @staticmethod
     def first_layer_with_shape_bias(x, w, b, shape_bias):
-        """x W_0[i] + b_0[i] + shape_bias[i, shape], as one baddbmm over the N * B (branch,
-        shape) pairs: the per-shape bias rides in baddbmm's bias argument, so no (N, M, H)
+        """x W_0[i] + b_0[i] + shape_bias[i, shape], as one `layer` over the N * B (branch,
+        shape) pairs: the per-shape bias rides in the layer's bias argument, so no (N, M, H)
         tensor is added to afterwards. Returns (N * B, P, H), not yet viewed as (N, M, H)."""
         N, M, _ = x.shape
         B, H = shape_bias.shape[1], w.shape[2]
         bias = (b.unsqueeze(1) + shape_bias).reshape(N * B, 1, H)  # (N*B, 1, H)
         weight = w.unsqueeze(1).expand(N, B, *w.shape[1:]).reshape(N * B, *w.shape[1:])  # small
-        return torch.baddbmm(bias, x.reshape(N * B, M // B, -1), weight)  # (N*B, P, H)
+        return layer(bias, x.reshape(N * B, M // B, -1), weight)  # (N*B, P, H)
 
 
 class Branches(nn.Module):

@@ -37,7 +37,7 @@ def test_quick_bench_writes_every_entry(tmp_path):
     for name in ("toy", "paper", bench.other_precision("toy", toy)):
         assert r[name]["steps_per_s"] > 0 and 0 < r[name]["peak_fraction"] < 1
         assert r[name]["gflop_per_step"] > 0
-    assert r["batched_vs_loop"] > 0
+    assert r["batched_vs_loop"] > 0 and r["oriented_vs_plain"] > 0
     assert r["toy_page_faults"]["glibc_default"] >= 0
     assert r["paper"]["minor_page_faults_per_step"] >= 0  # of the one timed step
     assert r["paper_huge_pages"] is None  # slow (two paper steps in a child): not with --quick
@@ -55,6 +55,14 @@ def test_quick_bench_writes_every_entry(tmp_path):
     assert r["copy_bandwidth_gbs"] > 0 and "paper_roofline" not in r  # the paper's: full run only
     assert roof["gflop_per_step"] == pytest.approx(r["toy"]["gflop_per_step"])
     assert roof["mb_per_step"] > 0 and roof["matmul_ms"] > 0 and 0 < roof["matmul_only_peak_fraction"]
+
+
+def test_plain_layers_swaps_the_branch_layers_and_puts_them_back():
+    import branches
+    oriented = branches.layer
+    with bench.plain_layers():
+        assert branches.layer is not oriented
+    assert branches.layer is oriented
 
 
 def test_a_bf16_step_is_measured_against_the_bf16_peak_only_where_there_is_one():

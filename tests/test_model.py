@@ -3,6 +3,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
+import branches
 from branches import DEFORMER_SLOPE, Branches, DAENet
 from encoder import Encoder, EncoderOutput
 from losses import total_loss
@@ -131,6 +132,36 @@ def test_batched_branches_have_the_loops_gradients():
     (reference_branch_loop(br, points, code) * weights).sum().backward()
     for name, p, g in zip([n for n, _ in br.named_parameters()], br.parameters(), batched):
         assert torch.allclose(g, p.grad, atol=1e-5), f"gradient of {name} differs"
+
+
+# (N, m, k, n) of every rule of branches.batched_product: wide, few columns, an outer product
+PRODUCT_SHAPES = [(2, 9, 3, 5), (2, 9, 5, 1), (2, 9, 5, 3), (2, 9, 1, 5), (2, 2, 5, 3)]
+
+
+@pytest.mark.parametrize("shape", PRODUCT_SHAPES)
+def test_batched_product_is_the_matmul_in_every_orientation(shape):
+    N, m, k, n = shape
+    a, b = torch.randn(N, m, k, dtype=torch.float64), torch.randn(N, k, n, dtype=torch.float64)
+    bias = torch.randn(N, 1, n, dtype=torch.float64)
+    assert torch.allclose(branches.batched_product(a, b), a @ b, atol=1e-12)
+    assert torch.allclose(branches.batched_product(a, b, bias), bias + a @ b, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", PRODUCT_SHAPES)
+def test_a_layers_gradients_are_exact(shape):
+    """_Layer's hand-written backward against finite differences (torch.autograd.gradcheck)."""
+    N, m, k, n = shape
+    bias, x, w = (torch.randn(*s, dtype=torch.float64, requires_grad=True)
+                  for s in [(N, 1, n), (N, m, k), (N, k, n)])
+    assert torch.autograd.gradcheck(branches._Layer.apply, (bias, x, w))
+
+
+def test_float32_layers_take_the_products_and_bfloat16_ones_plain_baddbmm():
+    bias, x, w = torch.randn(3, 1, 1), torch.randn(3, 40, 8), torch.randn(3, 8, 1)
+    out = branches.layer(bias, x, w)
+    assert out.is_contiguous() and torch.allclose(out, torch.baddbmm(bias, x, w), atol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # a bfloat16 step: to the bit as before
+        assert torch.equal(branches.layer(bias, x, w), torch.baddbmm(bias, x, w))
 
 
 def test_o_sum_and_o_max_and_absent_parts():
