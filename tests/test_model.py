@@ -157,8 +157,9 @@ def test_a_layers_gradients_are_exact(shape):
 
 
 def test_float32_layers_take_the_products_and_bfloat16_ones_plain_baddbmm():
-    bias, x, w = torch.randn(3, 1, 1), torch.randn(3, 40, 8), torch.randn(3, 8, 1)
+    bias, x, w = torch.randn(3, 1, 1), torch.randn(3, 40, 8), torch.randn(3, 8, 1, requires_grad=True)
     out = branches.layer(bias, x, w)
+    assert type(out.grad_fn).__name__ == "_LayerBackward"  # the oriented products ran
     assert out.is_contiguous() and torch.allclose(out, torch.baddbmm(bias, x, w), atol=1e-5)
     with torch.autocast("cpu", dtype=torch.bfloat16):  # a bfloat16 step: to the bit as before
         assert torch.equal(branches.layer(bias, x, w), torch.baddbmm(bias, x, w))
