@@ -274,7 +274,7 @@ def plain_layers():
     """Every branch layer as one plain torch.baddbmm, as before session 25 (and as bfloat16
     steps still are), instead of `branches.layer`'s oriented products; undone on exit."""
     oriented = branches.layer
-    branches.layer = lambda bias, x, w: torch.baddbmm(bias, x, w)
+    branches.layer = torch.baddbmm  # the same (bias, x, w) arguments, `layer`'s own fallback
     try:
         yield
     finally:
@@ -457,7 +457,7 @@ def main(argv=None) -> int:
     toy = TrainConfig()
     paper = paper_config()
     print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s (bfloat16: "
-          + (f"{peak_bf16:.1f})" if peak_bf16 else "no native bfloat16, emulated; its steps are "
+          + (f"{peak_bf16:.1f})" if peak_bf16 is not None else "no native bfloat16, emulated; its steps are "
              "measured against the float32 peak)"), flush=True)
     results = {"threads": torch.get_num_threads(), "matmul_peak_gflops": peak,
                "matmul_peak_gflops_bf16": peak_bf16}
@@ -479,7 +479,7 @@ def main(argv=None) -> int:
               f"{r['step_ms']:.1f} ms/step, "
               f"{r['steps_per_s']:.2f} steps/s, {r['gflop_per_step']:.2f} GFLOP/step, "
               f"{r['gflops']:.1f} GFLOP/s = {100 * r['peak_fraction']:.1f}% of "
-              f"{'the bf16' if cfg.bf16 and peak_bf16 else 'the'} peak, "
+              f"{'the bf16' if cfg.bf16 and peak_bf16 is not None else 'the'} peak, "
               f"{r['point_branch_evals_per_s'] / 1e6:.1f} M point-branch evals/s"
               + ("" if faults is None else f", {faults:.0f} page faults/step"), flush=True)
     results["batched_vs_loop"] = results["toy"]["batched_vs_loop"]
