@@ -36,6 +36,7 @@ from dataclasses import dataclass, field, fields
 
 import torch
 
+from encoder import RELEASE_EXISTENCE_TEMPERATURE
 from losses import ALPHA, BETA, SUM_WEIGHT
 from toy_data import CATEGORIES, CELL_RULES, DEFAULT_CATEGORY
 
@@ -197,6 +198,15 @@ class TrainConfig:
     # for chairs, off for the rest and for the paper's data.
     late_gamma_from_era: int | None = None
     late_gamma: float | None = None  # the late eras' gamma; None = the category's (else LATE_GAMMA)
+    # Not in the paper or the release: from era `existence_temperature_from_era` on (1-based;
+    # 0 = never) P_i = sigmoid((logit - 8) / T) with T = `existence_temperature` instead of 1
+    # (encoder.RELEASE_EXISTENCE_TEMPERATURE), so the last eras train, and the scores label,
+    # with existence scores pushed towards 0 or 1. The aim: a branch that the encoder half
+    # believes in on a shape that lacks its part (P_i of a few hundredths to 0.7 on armless
+    # chairs) wins label(p) = argmax_i P_i G_i(p) wherever the right part's occupancy is low;
+    # a sharper P_i leaves it nothing to win with (README, "Reading it honestly", the gate).
+    existence_temperature_from_era: int = 0
+    existence_temperature: float = 0.25  # T of those eras; 0.25 maps P_i = 0.1 to 1.5e-4, 0.9 to 0.9998
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
     sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
     beta: float = BETA  # weight of L_deform; paper: 100
@@ -291,13 +301,21 @@ class TrainConfig:
         """The weight of L_sparse in era `era` (0-based): `late_gamma` from `late_gamma_from_era` on."""
         return self.late_gamma if from_era_on(self.late_gamma_from_era, era) else self.gamma
 
+    def era_existence_temperature(self, era: int) -> float:
+        """The existence temperature T of era `era` (0-based): `existence_temperature` from
+        `existence_temperature_from_era` on, else the release's 1."""
+        if from_era_on(self.existence_temperature_from_era, era):
+            return self.existence_temperature
+        return RELEASE_EXISTENCE_TEMPERATURE
+
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
                     "iters_per_era", "eras", "batch_size", "iou_points_per_shape"]
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "late_gamma_from_era"]:
+        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "late_gamma_from_era",
+                     "existence_temperature_from_era"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
         for name in ["gamma", "late_gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
@@ -306,7 +324,7 @@ class TrainConfig:
                 raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")
         if self.alpha == 0 and self.sum_weight == 0:
             raise ValueError("--alpha 0 with --sum-weight 0 leaves no reconstruction loss to train on")
-        for name in ["lr", "keep_tolerance", "affine_bound", "translation_bound"]:
+        for name in ["lr", "keep_tolerance", "affine_bound", "translation_bound", "existence_temperature"]:
             value = getattr(self, name)
             if not 0 < value < math.inf:
                 raise ValueError(f"{option(name)} must be a finite number > 0, got {value}")

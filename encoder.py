@@ -31,6 +31,14 @@ LEAKY_SLOPE = 0.02  # NOTE(official code): leaky ReLU slope of the release's enc
 # NOTE(official code): P_i = sigmoid(logit - 8). The shift makes every part start almost
 # absent (P_i ~ 3e-4), so a part has to earn its existence through the reconstruction loss.
 EXISTENCE_LOGIT_SHIFT = -8.0
+# Not in the paper or the release: P_i = sigmoid((logit_i - 8) / T_i) with an existence
+# temperature T_i per branch, a buffer of the model (saved with its weights, so a model is
+# scored with the T_i it was trained with). T_i = 1 is the release's P_i, exactly; the trainer
+# lowers every T_i in the late eras when TrainConfig.existence_temperature_from_era asks it to.
+# A T_i below 1 pushes P_i towards 0 or 1 and leaves the 0.5 line where it is. revive(i) sets
+# T_i back to 1: at T_i = 0.25 a revived branch would start at sigmoid(-32) ~ 1e-14, with no
+# gradient to grow by, instead of the release's 3e-4.
+RELEASE_EXISTENCE_TEMPERATURE = 1.0
 # The encoder's last grid before the 4^3 -> 1 convolution.
 FINAL_GRID = 4
 # NOTE(official code): every entry of A_i - [I | 0] lies within +-0.5 (see Encoder.forward):
@@ -74,6 +82,8 @@ class Encoder(nn.Module):
         bounds = torch.full((3, 4), affine_bound)
         bounds[:, 3] = translation_bound
         self.register_buffer("offset_scale", bounds / RELEASE_AFFINE_BOUND, persistent=False)
+        self.register_buffer("existence_temperature",
+                             torch.full((n_branches,), RELEASE_EXISTENCE_TEMPERATURE))  # T_i, (N,)
         n_down = int(math.log2(resolution // FINAL_GRID))  # 2, 3 or 4 stride-2 layers
         layers, c_in = [], 1
         for k in range(n_down):
@@ -98,8 +108,9 @@ class Encoder(nn.Module):
             raise ValueError(f"encoder expects voxels of shape (B, {R}, {R}, {R}), "
                              f"got {tuple(voxels.shape)}")
         feature = self.conv(voxels.unsqueeze(1)).flatten(1)  # (B, 1, R, R, R) -> (B, F)
-        # P_i in [0, 1] (see EXISTENCE_LOGIT_SHIFT).
-        existence = torch.sigmoid(self.existence_head(feature) + EXISTENCE_LOGIT_SHIFT)  # (B, N)
+        # P_i in [0, 1] (see EXISTENCE_LOGIT_SHIFT and RELEASE_EXISTENCE_TEMPERATURE).
+        logit = self.existence_head(feature) + EXISTENCE_LOGIT_SHIFT  # (B, N); bfloat16 under autocast
+        existence = torch.sigmoid(logit / self.existence_temperature.to(logit.dtype))  # (B, N)
         pose = torch.sigmoid(self.pose_head(feature)).view(B, self.n_branches, -1)  # (B, N, 16)
         latent = pose[..., :Z_DIM]  # Z_i = sigmoid(.), (B, N, Z)   NOTE(official code)
         # NOTE(official code): A_i = [I | 0] + (sigmoid(.) - 0.5): the affine is learned as a
@@ -110,9 +121,17 @@ class Encoder(nn.Module):
         affine = offset + identity_affine(voxels.device, voxels.dtype)
         return EncoderOutput(affine=affine, latent=latent, existence=existence)
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        """Weights saved before the existence temperature existed load with the release's T_i = 1
+        (load_state_dict hands each module its own copy of the dict)."""
+        state_dict.setdefault(prefix + "existence_temperature",
+                              torch.full((self.n_branches,), RELEASE_EXISTENCE_TEMPERATURE))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     @torch.no_grad()
     def reset_branch_rows(self, i: int) -> None:
-        """The part of revive(i) that lives in E: re-draw the last layer's rows for P_i, Z_i, A_i.
+        """The part of revive(i) that lives in E: re-draw the last layer's rows for P_i, Z_i, A_i
+        (and set P_i's temperature T_i back to the release's 1).
 
         Paper Section 3.3: revive(i) re-initialises "the portion of the last layer of E that
         affects A_i, Z_i, and P_i". Weights are drawn as nn.Linear draws them, biases are zero,
@@ -125,6 +144,7 @@ class Encoder(nn.Module):
             bound = 1.0 / math.sqrt(head.in_features)  # nn.Linear's default uniform bound
             head.weight[rows].uniform_(-bound, bound)
             head.bias[rows].zero_()
+        self.existence_temperature[i] = RELEASE_EXISTENCE_TEMPERATURE  # see RELEASE_EXISTENCE_TEMPERATURE
 
 
 def identity_affine(device=None, dtype=None) -> torch.Tensor:

@@ -298,6 +298,10 @@ class Trainer:
         if cfg.revive and not self.on_grace:
             revived, dead = branches_to_revive(self.ages, self.existence_rate, self.era == 0,
                                                cfg.dead_threshold)
+        # Every T_i of P_i: 1, or lower in the late eras (revive(i) below sets its branch's back
+        # to 1; a revert restores the kept era's).
+        temperature = cfg.era_existence_temperature(self.era)
+        model.encoder.existence_temperature.fill_(temperature)
         for i in revived:
             model.revive(i)
             self.ages[i] = 0
@@ -358,7 +362,7 @@ class Trainer:
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
                   "kept_iou": self.kept_iou, "decision": decision,
                   "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
-                  "gamma": gamma,
+                  "gamma": gamma, "existence_temperature": temperature,
                   "revived": revived, "dead": dead, "ages": list(self.ages),
                   "existence_rate": [round(r, 4) for r in rate.tolist()],
                   "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
@@ -419,6 +423,7 @@ class Trainer:
                   f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']}"
                   + (f" ({r['sample_resolution']}^3 points)" if cfg.fine_from_era else "")
                   + (f" (gamma {r['gamma']})" if cfg.late_gamma_from_era else "")
+                  + (f" (T {r['existence_temperature']:g})" if cfg.existence_temperature_from_era else "")
                   + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
                   + f" | alive "
                   f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "

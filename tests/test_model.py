@@ -65,6 +65,47 @@ def test_affine_bounds_scale_the_offset_from_the_identity():
         Encoder(2, resolution=16, translation_bound=0.0)
 
 
+def test_existence_temperature_sharpens_p_i_about_its_half_line():
+    """P_i = sigmoid((logit_i - 8) / T_i) (encoder.RELEASE_EXISTENCE_TEMPERATURE): with the
+    existence head's output fixed at 8 + x, so that logit - 8 = x, T = 1 (the release) gives
+    sigmoid(x) and T = 0.25 gives sigmoid(4x): x = 1 goes 0.7311 -> 0.9820, x = -1 goes
+    0.2689 -> 0.0180, and x = 0 stays 0.5 at any T."""
+    enc = Encoder(n_branches=3, resolution=16, width=2)
+    voxels = (torch.rand(2, 16, 16, 16) > 0.5).float()
+    with torch.no_grad():
+        enc.existence_head.weight.zero_()
+        enc.existence_head.bias.copy_(torch.tensor([9.0, 7.0, 8.0]))
+    assert torch.equal(enc.existence_temperature, torch.ones(3))  # a new encoder is the release's
+    assert torch.allclose(enc(voxels).existence, torch.tensor([0.7311, 0.2689, 0.5]).expand(2, 3), atol=1e-4)
+    enc.existence_temperature.fill_(0.25)
+    assert torch.allclose(enc(voxels).existence, torch.tensor([0.9820, 0.0180, 0.5]).expand(2, 3), atol=1e-4)
+    enc.existence_temperature[0] = 1.0  # one T_i per branch
+    assert torch.allclose(enc(voxels).existence, torch.tensor([0.7311, 0.0180, 0.5]).expand(2, 3), atol=1e-4)
+
+
+def test_revive_sets_its_branchs_existence_temperature_back_to_one():
+    """At T_i = 0.25 a revived branch would start at sigmoid(-8 / 0.25) ~ 1e-14, with no
+    gradient to grow by: revive(i) starts it at the release's T_i = 1 (P_i ~ 3e-4)."""
+    model = DAENet(n_branches=3, resolution=16, encoder_width=2, hidden=H)
+    model.encoder.existence_temperature.fill_(0.25)
+    model.revive(1)
+    assert torch.equal(model.encoder.existence_temperature, torch.tensor([0.25, 1.0, 0.25]))
+
+
+def test_the_existence_temperature_is_saved_with_the_weights():
+    """A model is scored with the T_i it was trained with: T_i are in the state dict; weights
+    saved before they existed load with the release's T_i = 1, and the caller's dict is left
+    as it was."""
+    enc = Encoder(n_branches=2, resolution=16, width=2)
+    enc.existence_temperature.fill_(0.25)
+    again = Encoder(n_branches=2, resolution=16, width=2)
+    again.load_state_dict(enc.state_dict())
+    assert torch.equal(again.existence_temperature, torch.full((2,), 0.25))
+    older = {k: v for k, v in enc.state_dict().items() if k != "existence_temperature"}
+    again.load_state_dict(older)  # strict: no key is missing
+    assert torch.equal(again.existence_temperature, torch.ones(2)) and "existence_temperature" not in older
+
+
 def test_encoder_rejects_bad_resolution_and_shape():
     with pytest.raises(ValueError, match="one of"):
         Encoder(4, resolution=20)

@@ -506,6 +506,42 @@ def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
     assert [r["gamma"] for r in late.history] == [0.002, 2.0]
 
 
+def test_existence_temperature_takes_over_from_its_era_on():
+    cfg = TrainConfig(existence_temperature=0.5, existence_temperature_from_era=3)
+    assert [cfg.era_existence_temperature(e) for e in range(4)] == [1.0, 1.0, 0.5, 0.5]
+    assert [TrainConfig().era_existence_temperature(e) for e in range(12)] == [1.0] * 12  # off
+    for bad in (dict(existence_temperature=0.0), dict(existence_temperature=float("nan")),
+                dict(existence_temperature_from_era=-1)):
+        with pytest.raises(ValueError, match="--existence-temperature"):
+            TrainConfig(**bad).validate()
+
+
+def test_existence_temperature_changes_training_from_its_era_on_only(tmp_path, tiny_data):
+    """The same run with and without the late existence temperature: era 1 bit-identical, era
+    2 not; each era's history says its T, and the kept weights carry the T they trained with."""
+    runs = []
+    for name, start in [("plain", 0), ("sharp", 2)]:
+        t = tiny_trainer(tmp_path / name, tiny_data, seed=0, existence_temperature=0.25,
+                         existence_temperature_from_era=start, dead_threshold=0.0)  # only the oldest revives
+        t.run_era()
+        first = {k: v.clone() for k, v in t.model.state_dict().items()}
+        t.run_era()
+        runs.append((t, first))
+    (plain, plain_first), (sharp, sharp_first) = runs
+    assert all(torch.equal(plain_first[k], sharp_first[k]) for k in plain_first)
+    assert plain.history[0]["losses"] == sharp.history[0]["losses"]
+    assert plain.history[1]["losses"]["loss"] != sharp.history[1]["losses"]["loss"]
+    assert [r["existence_temperature"] for r in plain.history] == [1.0, 1.0]
+    assert [r["existence_temperature"] for r in sharp.history] == [1.0, 0.25]
+    kept_t = torch.ones(sharp.cfg.branches)  # a revert restores era 1's
+    if sharp.history[1]["decision"] == "keep":  # else 0.25, but 1 for the branches era 2 revived
+        kept_t = torch.full((sharp.cfg.branches,), 0.25)
+        kept_t[sharp.history[1]["revived"]] = 1.0
+    assert sharp.history[1]["revived"]  # the oldest branch at least
+    assert torch.equal(sharp.kept_state["encoder.existence_temperature"], kept_t)
+    assert torch.equal(sharp.model.encoder.existence_temperature, kept_t)
+
+
 def test_the_eras_adam_updates_the_weights_as_a_plain_adam_does():
     """trainer.new_optimizer (Adam with foreach=True, faster on the CPU) against
     torch.optim.Adam's default per-tensor loop: the same weights to the bit after 5 steps."""
