@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from config import BEFORE_FIELD_EXISTED, TrainConfig, option
+from encoder import RELEASE_EXISTENCE_TEMPERATURE
 
 if TYPE_CHECKING:
     from branches import DAENet
@@ -133,6 +134,15 @@ RESUME_KEYS = ("era", "step", "ages", "kept_iou", "existence_rate", "history", "
                "rng_batches")
 
 
+def with_later_buffers(state, cfg: TrainConfig):
+    """Weights saved before a buffer of the model existed, with that buffer as such a model
+    computed: the existence temperatures T_i at the release's 1 (session 26)."""
+    if isinstance(state, dict) and "encoder.existence_temperature" not in state:
+        state = {**state, "encoder.existence_temperature":
+                 torch.full((cfg.branches,), RELEASE_EXISTENCE_TEMPERATURE)}
+    return state
+
+
 def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig, dict]:
     """(model with the last kept era's weights, its config, the whole checkpoint dict).
     A missing file raises FileNotFoundError; anything else wrong with it a one-line ValueError."""
@@ -153,6 +163,9 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig
         raise ValueError(f"{path}: its config has fields this trainer.py does not know: {unknown}")
     cfg = TrainConfig(**{**BEFORE_FIELD_EXISTED, **ckpt["config"], "device": device})
     model = build_model(cfg).to(device)
+    for key in ("model", "grace_model"):  # grace_model: None but in a grace era's checkpoint
+        if key in ckpt:
+            ckpt[key] = with_later_buffers(ckpt[key], cfg)
     problem = state_mismatch(model.state_dict(), ckpt["model"])
     if problem:
         raise ValueError(f"{path}: its weights do not fit its own config (--branches {cfg.branches}, "

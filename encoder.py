@@ -121,13 +121,6 @@ class Encoder(nn.Module):
         affine = offset + identity_affine(voxels.device, voxels.dtype)
         return EncoderOutput(affine=affine, latent=latent, existence=existence)
 
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        """Weights saved before the existence temperature existed load with the release's T_i = 1
-        (load_state_dict hands each module its own copy of the dict)."""
-        state_dict.setdefault(prefix + "existence_temperature",
-                              torch.full((self.n_branches,), RELEASE_EXISTENCE_TEMPERATURE))
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
-
     @torch.no_grad()
     def reset_branch_rows(self, i: int) -> None:
         """The part of revive(i) that lives in E: re-draw the last layer's rows for P_i, Z_i, A_i

@@ -93,17 +93,12 @@ def test_revive_sets_its_branchs_existence_temperature_back_to_one():
 
 
 def test_the_existence_temperature_is_saved_with_the_weights():
-    """A model is scored with the T_i it was trained with: T_i are in the state dict; weights
-    saved before they existed load with the release's T_i = 1, and the caller's dict is left
-    as it was."""
+    """A model is scored with the T_i it was trained with: T_i are in the state dict."""
     enc = Encoder(n_branches=2, resolution=16, width=2)
     enc.existence_temperature.fill_(0.25)
     again = Encoder(n_branches=2, resolution=16, width=2)
     again.load_state_dict(enc.state_dict())
     assert torch.equal(again.existence_temperature, torch.full((2,), 0.25))
-    older = {k: v for k, v in enc.state_dict().items() if k != "existence_temperature"}
-    again.load_state_dict(older)  # strict: no key is missing
-    assert torch.equal(again.existence_temperature, torch.ones(2)) and "existence_temperature" not in older
 
 
 def test_encoder_rejects_bad_resolution_and_shape():

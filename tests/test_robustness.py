@@ -529,3 +529,16 @@ def test_a_chair_checkpoint_from_before_the_late_gamma_reads_as_one_gamma(run_di
     torch.save(ckpt, tmp_path / "old.pt")
     cfg = load_checkpoint(str(tmp_path / "old.pt"))[1]
     assert (cfg.late_gamma_from_era, cfg.late_gamma) == (0, 0.01)
+
+
+def test_a_checkpoint_from_before_the_existence_temperature_loads_and_resumes_at_t_1(run_dir, tmp_path):
+    """Weights saved before session 26 hold no encoder.existence_temperature: they load, and
+    resume, with the release's T_i = 1 (checkpoints.with_later_buffers), what they computed."""
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    del ckpt["model"]["encoder.existence_temperature"]
+    del ckpt["config"]["existence_temperature_from_era"], ckpt["config"]["existence_temperature"]
+    torch.save(ckpt, tmp_path / "checkpoint.pt")
+    model, cfg, _ = load_checkpoint(str(tmp_path / "checkpoint.pt"))
+    assert torch.equal(model.encoder.existence_temperature, torch.ones(cfg.branches))
+    assert cfg.existence_temperature_from_era == 0
+    assert trainer.main(TINY_ARGS + ["--out", str(tmp_path), "--resume", "--eras", "3"]) == 0
