@@ -110,12 +110,18 @@ def from_era_on(start: int, era: int) -> bool:
 # 0.016 and 0.028 (5 of the 6 seeds; README, "What was tried", sessions 14 and 15; the
 # main job's own draw, seed 0 on 2 threads, fell by 0.012: Quick start). On
 # tables and lamps a late gamma of 0.01 lowered the means (-0.007, -0.016; session 13), so
-# they keep one gamma throughout.
+# they keep one gamma throughout. Chairs also label and train their last three eras with
+# sharper existence scores (existence temperature 0.25 from era 9 on, not in the paper):
+# continued from the same era-8 runs, 6 seeds in bfloat16, it lifted the chair's mean by
+# 0.005 and cut its spread from 0.011 to 0.004 (3 seeds up by 0.007-0.025, 3 down by
+# 0.004-0.008), and the main job's own draw by 0.025 (README, "What was tried", session 27).
+# Tables and lamps were not tried with it, so they keep the release's P_i.
 LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
 CATEGORY_SETTINGS: dict[str, dict] = {
-    "chair": dict(late_gamma_from_era=9, late_gamma=0.02),
+    "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9),
 }
-NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA)  # tables, lamps, the paper's data
+NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # tables, lamps, the paper's data
+                            existence_temperature_from_era=0)
 
 
 def category_settings(category: str | None) -> dict:
@@ -205,7 +211,9 @@ class TrainConfig:
     # believes in on a shape that lacks its part (P_i of a few hundredths to 0.7 on armless
     # chairs) wins label(p) = argmax_i P_i G_i(p) wherever the right part's occupancy is low;
     # a sharper P_i leaves it nothing to win with (README, "Reading it honestly", the gate).
-    existence_temperature_from_era: int = 0
+    # None (the default) = the toy category's choice, CATEGORY_SETTINGS: from era 9 on for
+    # chairs, never for the rest and for the paper's data.
+    existence_temperature_from_era: int | None = None
     existence_temperature: float = 0.25  # T of those eras; 0.25 maps P_i = 0.1 to 1.5e-4, 0.9 to 0.9998
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
     sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
@@ -365,7 +373,8 @@ class TrainConfig:
 
 
 # What a run whose config.json (or checkpoint) predates a field did, where that differs from
-# the field's default now: such runs trained in float32, with one gamma throughout.
+# the field's default now: such runs trained in float32, with one gamma throughout and the
+# release's existence P_i (temperature 1).
 BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.

@@ -509,11 +509,34 @@ def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
 def test_existence_temperature_takes_over_from_its_era_on():
     cfg = TrainConfig(existence_temperature=0.5, existence_temperature_from_era=3)
     assert [cfg.era_existence_temperature(e) for e in range(4)] == [1.0, 1.0, 0.5, 0.5]
-    assert [TrainConfig().era_existence_temperature(e) for e in range(12)] == [1.0] * 12  # off
+    never = TrainConfig(existence_temperature_from_era=0)
+    assert [never.era_existence_temperature(e) for e in range(12)] == [1.0] * 12  # 0 = never
     for bad in (dict(existence_temperature=0.0), dict(existence_temperature=float("nan")),
                 dict(existence_temperature_from_era=-1)):
         with pytest.raises(ValueError, match="--existence-temperature"):
             TrainConfig(**bad).validate()
+
+
+def test_each_toy_category_chooses_its_own_existence_temperature():
+    """The chair's own choice (config.CATEGORY_SETTINGS): T = 0.25 from era 9 on; the table,
+    the lamp and the paper's data keep the release's T = 1; a value given always wins."""
+    def temperatures(cfg):
+        return [cfg.era_existence_temperature(e) for e in (0, 7, 8, 10)]  # eras 1, 8, 9 and 11
+    chair = [1.0, 1.0, 0.25, 0.25]
+    assert temperatures(TrainConfig()) == temperatures(TrainConfig(category="chair")) == chair
+    for other in [TrainConfig(category="table"), TrainConfig(category="lamp"),
+                  TrainConfig(data=__file__)]:  # data: the paper's files, whatever the category
+        assert other.existence_temperature_from_era == 0
+        assert temperatures(other) == [1.0] * 4
+    assert temperatures(TrainConfig(existence_temperature_from_era=0)) == [1.0] * 4
+    assert temperatures(TrainConfig(category="table", existence_temperature_from_era=9)) == chair
+    # the command line: the same choices, and an option given wins over the category's
+    assert temperatures(config.parse_args([])[0]) == chair
+    assert temperatures(config.parse_args(["--category", "lamp"])[0]) == [1.0] * 4
+    assert temperatures(config.parse_args(["--existence-temperature-from-era", "0"])[0]) == [1.0] * 4
+    assert temperatures(config.parse_args(["--existence-temperature", "0.5"])[0]) == [1.0, 1.0, 0.5, 0.5]
+    assert temperatures(config.parse_args(["--category", "table", "--existence-temperature-from-era",
+                                           "8"])[0]) == [1.0, 0.25, 0.25, 0.25]
 
 
 def test_existence_temperature_changes_training_from_its_era_on_only(tmp_path, tiny_data):
