@@ -487,17 +487,24 @@ def test_each_toy_category_chooses_its_own_late_gamma():
         [0.002, 0.01, 0.01, 0.01]
 
 
-def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
-    """The same run with and without a late gamma: era 1 bit-identical, era 2 not (its
-    L_sparse weighs 1000x more), and each era's history says which gamma it trained with."""
+def two_eras_each(tmp_path, tiny_data, settings: dict[str, dict]) -> list[tuple]:
+    """(trainer, its weights after era 1) for two eras of a tiny run with each named setting."""
     runs = []
-    for name, late in [("plain", 0), ("late", 2)]:
-        t = tiny_trainer(tmp_path / name, tiny_data, seed=0, late_gamma=2.0, late_gamma_from_era=late)
+    for name, overrides in settings.items():
+        t = tiny_trainer(tmp_path / name, tiny_data, seed=0, **overrides)
         t.run_era()
         first = {k: v.clone() for k, v in t.model.state_dict().items()}
         t.run_era()
         runs.append((t, first))
-    (plain, plain_first), (late, late_first) = runs
+    return runs
+
+
+def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
+    """The same run with and without a late gamma: era 1 bit-identical, era 2 not (its
+    L_sparse weighs 1000x more), and each era's history says which gamma it trained with."""
+    (plain, plain_first), (late, late_first) = two_eras_each(tmp_path, tiny_data, {
+        "plain": dict(late_gamma=2.0, late_gamma_from_era=0),
+        "late": dict(late_gamma=2.0, late_gamma_from_era=2)})
     assert all(torch.equal(plain_first[k], late_first[k]) for k in plain_first)
     assert plain.history[0]["losses"] == late.history[0]["losses"]
     assert plain.history[1]["losses"]["loss"] != late.history[1]["losses"]["loss"]
@@ -542,15 +549,10 @@ def test_each_toy_category_chooses_its_own_existence_temperature():
 def test_existence_temperature_changes_training_from_its_era_on_only(tmp_path, tiny_data):
     """The same run with and without the late existence temperature: era 1 bit-identical, era
     2 not; each era's history says its T, and the kept weights carry the T they trained with."""
-    runs = []
-    for name, start in [("plain", 0), ("sharp", 2)]:
-        t = tiny_trainer(tmp_path / name, tiny_data, seed=0, existence_temperature=0.25,
-                         existence_temperature_from_era=start, dead_threshold=0.0)  # only the oldest revives
-        t.run_era()
-        first = {k: v.clone() for k, v in t.model.state_dict().items()}
-        t.run_era()
-        runs.append((t, first))
-    (plain, plain_first), (sharp, sharp_first) = runs
+    sharp_from = lambda era: dict(existence_temperature=0.25, existence_temperature_from_era=era,
+                                  dead_threshold=0.0)  # only the oldest revives
+    (plain, plain_first), (sharp, sharp_first) = two_eras_each(tmp_path, tiny_data, {
+        "plain": sharp_from(0), "sharp": sharp_from(2)})
     assert all(torch.equal(plain_first[k], sharp_first[k]) for k in plain_first)
     assert plain.history[0]["losses"] == sharp.history[0]["losses"]
     assert plain.history[1]["losses"]["loss"] != sharp.history[1]["losses"]["loss"]
