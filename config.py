@@ -115,7 +115,8 @@ def from_era_on(start: int, era: int) -> bool:
 # continued from the same era-8 runs, 6 seeds in bfloat16, it lifted the chair's mean by
 # 0.005 and cut its spread from 0.011 to 0.004 (3 seeds up by 0.007-0.025, 3 down by
 # 0.004-0.008), and the main job's own draw by 0.025 (README, "What was tried", session 27).
-# Tables and lamps were not tried with it, so they keep the release's P_i.
+# On tables and lamps (3 seeds each, the same way) it lowered the means (-0.021, -0.003;
+# table seed 0 fell into the pedestal-shelf minimum), so they keep the release's P_i.
 LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
 CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9),
