@@ -2,7 +2,8 @@
 
 The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
 it the five ways that explained the toy runs of this project (README, "Reading it honestly"),
-and reads one thing that needs no labels (6):
+and reads one thing that needs no labels (6) and one that needs only the branch -> part
+mapping (7):
 
 1. **By structure.** The toy shapes carry a structure id (`chair/arms/4legs`,
    `lamp/arc/cone`, ...). A structure that scores far below the others points at the data
@@ -41,6 +42,15 @@ and reads one thing that needs no labels (6):
    AT_BOUND of their bound, for the 3 x 3 part and the translation. It needs no labels.
    Widening the bound (`--affine-bound`, `--translation-bound`) did not free the 3 x 3
    entries: as many sat at a bound of 1 as at 0.5 (README, "What was tried", session 19).
+
+7. **Template tops.** Each template G_i = sigmoid(g_i) levels off inside its part at a
+   value of its own, below 1: the squared error of Eq. 2-3 pulls ever more weakly as the
+   sigmoid saturates. In the chair runs these tops lie between 0.75 and 0.97, the seat's
+   highest. Where two parts fill the same cells, the branch with the higher top explains
+   them at less loss, and there the seat's branch takes the tops of the legs (section 3's
+   confusion). This prints, per labelled part, the top of each of its branches: the highest
+   G_i at the labelled points of the shapes where P_i > 0.5. It needs no labels but the
+   mapping.
 
 It also prints the mIoU when the argmax ignores the branches a shape's own P_i says are
 absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's label
@@ -111,6 +121,19 @@ def unclaimed(model, shapes) -> np.ndarray:
     """(sum Q_s,) bool: the labelled points of `shapes` where max_i O_i(p) <= UNCLAIMED_BELOW."""
     _, _, best = segment_with_best(model, shapes)
     return np.concatenate(best) <= UNCLAIMED_BELOW
+
+
+@torch.no_grad()
+def template_tops(model, shapes) -> np.ndarray:
+    """(N,) per branch, the highest G_i(p_hat_i) at the labelled points of the shapes where
+    its P_i > 0.5 (nan where it exists on none), one shape at a time."""
+    tops = np.full(model.n_branches, -np.inf)
+    for s, points in enumerate(shapes.surface_points):
+        out = model(shapes.voxels[s:s + 1], torch.as_tensor(np.asarray(points, np.float32))[None])
+        here = out.existence[0].numpy() > PAPER_EXISTENCE_THRESHOLD  # (N,)
+        G = out.template_occupancy[0].numpy()  # (N, Q)
+        tops[here] = np.maximum(tops[here], G[here].max(axis=1))
+    return np.where(np.isfinite(tops), tops, np.nan)
 
 
 def structure_groups(structures: list, depth: int | None = None) -> list:
@@ -265,6 +288,19 @@ def print_bound_shares(model, test) -> None:
           f"branch {worst} ({shares[worst, 0]:.0%}, {shares[worst, 1]:.0%} on {weights[worst]} shapes)")
 
 
+def print_template_tops(model, labels, test) -> None:
+    """Section 7 of the docstring: per labelled part, its branches' tops, highest first."""
+    tops = template_tops(model, test)
+    parts = []
+    for k, name in enumerate(test.part_names):
+        mine = [i for i in np.argsort(-np.nan_to_num(tops, nan=-1.0)) if labels.mapping[i] == k
+                and np.isfinite(tops[i])]
+        if mine:
+            parts.append(f"{name} " + ", ".join(f"{tops[i]:.3f} (branch {i})" for i in mine))
+    print(f"template tops (the highest G_i at the labelled points, on the shapes where P_i > "
+          f"{PAPER_EXISTENCE_THRESHOLD}): " + ("; ".join(parts) if parts else "no branch exists"))
+
+
 def print_diagnosis(model, test, depth: int | None, resolution: int, train=None) -> None:
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
@@ -291,6 +327,7 @@ def print_diagnosis(model, test, depth: int | None, resolution: int, train=None)
     print_wrong_points(labels, test, resolution)
     print_unclaimed(model, labels, test, train)
     print_bound_shares(model, test)
+    print_template_tops(model, labels, test)
     gated = label_parts(model, test, existence_gate=PAPER_EXISTENCE_THRESHOLD)
     print(f"mIoU if the argmax ignored branches with P_i < {PAPER_EXISTENCE_THRESHOLD} "
           f"(a diagnostic, not the paper's rule): "

@@ -176,3 +176,22 @@ def test_affine_offsets_read_a_i_from_the_encoder():
     offset, existence = diagnose.affine_offsets(model, shapes)
     shares = diagnose.bound_shares(offset, existence, np.full((3, 4), 0.5))
     assert np.allclose(shares[0], [1.0, 1.0]) and np.isnan(shares[1]).all()
+
+
+def test_a_template_top_is_its_highest_g_i_where_the_branch_exists(capsys):
+    """Each template's last layer fixed at a constant logit: G_0 = sigmoid(1) = 0.7311 and
+    G_1 = sigmoid(3) = 0.9526 at every point; G_2 = 0.9526 too, but its P_2 = 0.2 < 0.5 on
+    every shape, so it has no top. The printed line lists the tops per labelled part."""
+    import torch
+    from types import SimpleNamespace
+
+    shapes, model = shapes_and_model_with_existence([0.9, 0.8, 0.2])
+    with torch.no_grad():
+        model.branches.template.weights[-1].zero_()
+        model.branches.template.biases[-1].copy_(torch.tensor([[1.0], [3.0], [3.0]]))
+    tops = diagnose.template_tops(model, shapes)
+    assert np.allclose(tops[:2], [0.7311, 0.9526], atol=1e-4) and np.isnan(tops[2])
+    diagnose.print_template_tops(model, SimpleNamespace(mapping=np.array([1, 1, 0])), shapes)
+    line = capsys.readouterr().out
+    assert f"{shapes.part_names[1]} 0.953 (branch 1), 0.731 (branch 0)" in line
+    assert "branch 2" not in line
