@@ -53,6 +53,17 @@ TEMPLATE_LAST_INIT = -math.sqrt(3.14 * 4 / RELEASE_HIDDEN)
 # soft blob as the full model's templates (the blob above needs a zero first-layer bias), and
 # learns how much Z_i shifts it (its gradient is Z_i times that of the first layer's bias).
 TEMPLATE_LATENT_INIT = 0.0
+# Not in the paper or the release: G_i(p) = sigmoid(g_i(p) / T_G) with one template
+# temperature T_G for all N templates, a buffer of the model (saved with its weights, so a
+# model is scored with the T_G it was trained with). T_G = 1 is the paper's and the release's
+# sigmoid, exactly; the trainer lowers T_G in the late eras when
+# TrainConfig.template_temperature_from_era asks it to. Dividing the logit g_i by T_G < 1
+# leaves every level set G_i = 0.5 where it is and lifts each template's flat top towards 1:
+# trained plainly, the tops settle at 0.75-0.97, different per branch, and where two parts
+# meet the loss prefers the template with the higher top (the seat's, 0.97 against the
+# legs' 0.90 in a chair run), which then takes the junction's cells (README, "What was
+# tried", session 28).
+RELEASE_TEMPLATE_TEMPERATURE = 1.0
 
 
 # ----------------------------------------------------------------------------- batched products
@@ -181,8 +192,9 @@ class Branches(nn.Module):
         # weight, applied once per shape instead of once per point.
         self.deformer = BranchMLP(n_branches, [3, hidden, hidden, 3], DEFORMER_SLOPE)
         self.deformer_latent = nn.Parameter(torch.empty(n_branches, z_dim, hidden))  # (N, Z, H)
-        # G_i: 3 -> H -> H -> 1, then a sigmoid.
+        # G_i: 3 -> H -> H -> 1, then a sigmoid (of the logit over T_G, RELEASE_TEMPLATE_TEMPERATURE).
         self.template = BranchMLP(n_branches, [3, hidden, hidden, 1], TEMPLATE_SLOPE)
+        self.register_buffer("template_temperature", torch.tensor(RELEASE_TEMPLATE_TEMPERATURE))  # T_G, ()
         # The base model's G_i(p, Z_i): the Z part of its first layer, as D_i's above. The
         # paper's B takes "shape latent code"; we give it the same Z_i (Z_DIM = 4) as D_i.
         self.template_latent = (nn.Parameter(torch.empty(n_branches, z_dim, hidden))  # (N, Z, H)
@@ -223,12 +235,15 @@ class Branches(nn.Module):
         """G_i(p_hat_i): p_hat (N, M, 3) in each template's canonical frame -> (N, M) in [0, 1].
         The base model's G_i(p_hat_i, Z_i) also needs latent Z_i (B, N, Z), M = B * P."""
         if self.template_latent is None:
-            return torch.sigmoid(self.template(p_hat)).squeeze(-1)
-        if latent is None:
+            logit = self.template(p_hat)  # g_i(p_hat_i), (N, M, 1)
+        elif latent is None:
             raise ValueError("this model's templates are conditioned on Z_i (template_latent): "
                              "give the latent codes")
-        shape_bias = torch.einsum("bnz,nzh->nbh", latent, self.template_latent)  # (N, B, H)
-        return torch.sigmoid(self.template(p_hat, shape_bias)).squeeze(-1)
+        else:
+            shape_bias = torch.einsum("bnz,nzh->nbh", latent, self.template_latent)  # (N, B, H)
+            logit = self.template(p_hat, shape_bias)
+        # G_i = sigmoid(g_i / T_G); T_G = 1 (the paper) divides by exactly 1
+        return torch.sigmoid(logit / self.template_temperature.to(logit.dtype)).squeeze(-1)
 
     def forward(self, points: torch.Tensor, code: EncoderOutput, deform: bool = True) -> BranchOutput:
         B, P, _ = points.shape

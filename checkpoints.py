@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from config import BEFORE_FIELD_EXISTED, TrainConfig, option
+from branches import RELEASE_TEMPLATE_TEMPERATURE
 from encoder import RELEASE_EXISTENCE_TEMPERATURE
 
 if TYPE_CHECKING:
@@ -136,10 +137,13 @@ RESUME_KEYS = ("era", "step", "ages", "kept_iou", "existence_rate", "history", "
 
 def with_later_buffers(state, cfg: TrainConfig):
     """Weights saved before a buffer of the model existed, with that buffer as such a model
-    computed: the existence temperatures T_i at the release's 1 (session 26)."""
+    computed: the existence temperatures T_i at the release's 1 (session 26) and the template
+    temperature T_G at the paper's 1 (session 28)."""
     if isinstance(state, dict) and "encoder.existence_temperature" not in state:
         state = {**state, "encoder.existence_temperature":
                  torch.full((cfg.branches,), RELEASE_EXISTENCE_TEMPERATURE)}
+    if isinstance(state, dict) and "branches.template_temperature" not in state:
+        state = {**state, "branches.template_temperature": torch.tensor(RELEASE_TEMPLATE_TEMPERATURE)}
     return state
 
 

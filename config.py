@@ -36,6 +36,7 @@ from dataclasses import dataclass, field, fields
 
 import torch
 
+from branches import RELEASE_TEMPLATE_TEMPERATURE
 from encoder import RELEASE_EXISTENCE_TEMPERATURE
 from losses import ALPHA, BETA, SUM_WEIGHT
 from toy_data import CATEGORIES, CELL_RULES, DEFAULT_CATEGORY
@@ -216,6 +217,16 @@ class TrainConfig:
     # chairs, never for the rest and for the paper's data.
     existence_temperature_from_era: int | None = None
     existence_temperature: float = 0.25  # T of those eras; 0.25 maps P_i = 0.1 to 1.5e-4, 0.9 to 0.9998
+    # Not in the paper or the release: from era `template_temperature_from_era` on (1-based;
+    # 0 = never, the default) G_i = sigmoid(g_i / T_G) with T_G = `template_temperature`
+    # instead of 1 (branches.RELEASE_TEMPLATE_TEMPERATURE), so the last eras train, and the
+    # scores label, with every template's flat top lifted towards 1 and its 0.5 level set
+    # where it was. The aim: where two parts meet, the part whose template tops out higher
+    # takes the shared cells (the seat takes the tops of the legs). Off by default: from era 9
+    # on, 6 chair seeds moved by +0.003 on average at T_G = 0.5 (two fell) and by -0.012 at
+    # 0.25, and tables and lamps fell (README, "What was tried", session 28).
+    template_temperature_from_era: int = 0
+    template_temperature: float = 0.5  # T_G of those eras; 0.5 maps a top of 0.90 to 0.988, 0.75 to 0.90
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
     sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
     beta: float = BETA  # weight of L_deform; paper: 100
@@ -317,6 +328,13 @@ class TrainConfig:
             return self.existence_temperature
         return RELEASE_EXISTENCE_TEMPERATURE
 
+    def era_template_temperature(self, era: int) -> float:
+        """The template temperature T_G of era `era` (0-based): `template_temperature` from
+        `template_temperature_from_era` on, else the paper's 1."""
+        if from_era_on(self.template_temperature_from_era, era):
+            return self.template_temperature
+        return RELEASE_TEMPLATE_TEMPERATURE
+
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
                     "iters_per_era", "eras", "batch_size", "iou_points_per_shape"]
@@ -324,7 +342,7 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
         for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "late_gamma_from_era",
-                     "existence_temperature_from_era"]:
+                     "existence_temperature_from_era", "template_temperature_from_era"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
         for name in ["gamma", "late_gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
@@ -333,7 +351,8 @@ class TrainConfig:
                 raise ValueError(f"{option(name)} must be a finite number >= 0, got {value}")
         if self.alpha == 0 and self.sum_weight == 0:
             raise ValueError("--alpha 0 with --sum-weight 0 leaves no reconstruction loss to train on")
-        for name in ["lr", "keep_tolerance", "affine_bound", "translation_bound", "existence_temperature"]:
+        for name in ["lr", "keep_tolerance", "affine_bound", "translation_bound", "existence_temperature",
+                     "template_temperature"]:
             value = getattr(self, name)
             if not 0 < value < math.inf:
                 raise ValueError(f"{option(name)} must be a finite number > 0, got {value}")
@@ -375,7 +394,7 @@ class TrainConfig:
 
 # What a run whose config.json (or checkpoint) predates a field did, where that differs from
 # the field's default now: such runs trained in float32, with one gamma throughout and the
-# release's existence P_i (temperature 1).
+# release's existence P_i and templates G_i (temperatures 1).
 BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.

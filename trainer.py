@@ -302,6 +302,8 @@ class Trainer:
         # to 1; a revert restores the kept era's).
         temperature = cfg.era_existence_temperature(self.era)
         model.encoder.existence_temperature.fill_(temperature)
+        template_temperature = cfg.era_template_temperature(self.era)  # T_G of every G_i
+        model.branches.template_temperature.fill_(template_temperature)
         for i in revived:
             model.revive(i)
             self.ages[i] = 0
@@ -363,6 +365,7 @@ class Trainer:
                   "kept_iou": self.kept_iou, "decision": decision,
                   "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
                   "gamma": gamma, "existence_temperature": temperature,
+                  "template_temperature": template_temperature,
                   "revived": revived, "dead": dead, "ages": list(self.ages),
                   "existence_rate": [round(r, 4) for r in rate.tolist()],
                   "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
@@ -424,6 +427,7 @@ class Trainer:
                   + (f" ({r['sample_resolution']}^3 points)" if cfg.fine_from_era else "")
                   + (f" (gamma {r['gamma']})" if cfg.late_gamma_from_era else "")
                   + (f" (T {r['existence_temperature']:g})" if cfg.existence_temperature_from_era else "")
+                  + (f" (T_G {r['template_temperature']:g})" if cfg.template_temperature_from_era else "")
                   + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
                   + f" | alive "
                   f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "

@@ -101,6 +101,47 @@ def test_the_existence_temperature_is_saved_with_the_weights():
     assert torch.equal(again.existence_temperature, torch.full((2,), 0.25))
 
 
+def test_template_temperature_sharpens_g_i_about_its_half_line():
+    """G_i = sigmoid(g_i / T_G) (branches.RELEASE_TEMPLATE_TEMPERATURE): with each template's
+    last layer fixed at the constant logit g_i = 1, -1, 0, T_G = 1 (the paper) gives
+    sigmoid(g): 0.7311, 0.2689, 0.5, and T_G = 0.5 gives sigmoid(2g): 0.8808, 0.1192, 0.5,
+    for every branch at once; revive(i) leaves T_G alone (it is one number for all N)."""
+    model = DAENet(n_branches=3, resolution=16, encoder_width=2, hidden=H)
+    with torch.no_grad():
+        model.branches.template.weights[2].zero_()
+        model.branches.template.biases[2].copy_(torch.tensor([[1.0], [-1.0], [0.0]]))
+    p_hat = torch.rand(3, 5, 3) - 0.5  # (N, M, 3)
+    assert torch.equal(model.branches.template_temperature, torch.tensor(1.0))  # a new model is the paper's
+    expected = lambda values: torch.tensor(values).view(3, 1).expand(3, 5)
+    assert torch.allclose(model.branches.templates(p_hat), expected([0.7311, 0.2689, 0.5]), atol=1e-4)
+    model.branches.template_temperature.fill_(0.5)
+    assert torch.allclose(model.branches.templates(p_hat), expected([0.8808, 0.1192, 0.5]), atol=1e-4)
+    model.revive(1)
+    assert torch.equal(model.branches.template_temperature, torch.tensor(0.5))
+
+
+def test_template_temperature_one_computes_the_paper_s_g_i_bit_for_bit():
+    """T_G = 1 divides by exactly 1: the whole forward pass is the plain sigmoid's."""
+    model = DAENet(n_branches=3, resolution=16, encoder_width=2, hidden=H)
+    perturb_(model)
+    voxels, points = (torch.rand(2, 16, 16, 16) > 0.5).float(), torch.rand(2, 7, 3) - 0.5
+    out = model(voxels, points)
+    code = model.encoder(voxels)
+    p_local = torch.einsum("bnij,bpj->nbpi", code.affine[..., :3], points) + code.affine[..., 3].transpose(0, 1).unsqueeze(2)
+    p_hat = p_local + model.branches.deform(p_local, code.latent)
+    plain = torch.sigmoid(model.branches.template(p_hat.reshape(3, 14, 3))).view(3, 2, 7).transpose(0, 1)
+    assert torch.equal(out.template_occupancy, plain)
+
+
+def test_the_template_temperature_is_saved_with_the_weights():
+    """A model is scored with the T_G it was trained with: T_G is in the state dict."""
+    model = DAENet(n_branches=2, resolution=16, encoder_width=2, hidden=H)
+    model.branches.template_temperature.fill_(0.5)
+    again = DAENet(n_branches=2, resolution=16, encoder_width=2, hidden=H)
+    again.load_state_dict(model.state_dict())
+    assert torch.equal(again.branches.template_temperature, torch.tensor(0.5))
+
+
 def test_encoder_rejects_bad_resolution_and_shape():
     with pytest.raises(ValueError, match="one of"):
         Encoder(4, resolution=20)
@@ -232,7 +273,7 @@ def test_revive_changes_exactly_branch_i():
     for name, old in before.items():
         new = after[name]
         head = next((h for h in rows if name.startswith(h)), None)
-        if name.startswith("branches."):
+        if name.startswith("branches.") and old.dim() > 0:  # T_G, one number for all, is not
             mask = torch.zeros_like(old, dtype=torch.bool)
             mask[i] = True  # branch-major: index i of dimension 0
         elif head is not None:
@@ -244,7 +285,7 @@ def test_revive_changes_exactly_branch_i():
         assert torch.equal(old[~mask], new[~mask]), f"{name}: another branch's values changed"
         assert not torch.equal(old[mask], new[mask]), f"{name}: branch {i}'s values were kept"
         changed_somewhere += 1
-    assert changed_somewhere == len([k for k in before if k.startswith("branches.")]) + 4
+    assert changed_somewhere == len([k for k, v in before.items() if k.startswith("branches.") and v.dim()]) + 4
 
 
 def test_gradients_reach_every_parameter():

@@ -542,3 +542,16 @@ def test_a_checkpoint_from_before_the_existence_temperature_loads_and_resumes_at
     assert torch.equal(model.encoder.existence_temperature, torch.ones(cfg.branches))
     assert cfg.existence_temperature_from_era == 0
     assert trainer.main(TINY_ARGS + ["--out", str(tmp_path), "--resume", "--eras", "3"]) == 0
+
+
+def test_a_checkpoint_from_before_the_template_temperature_loads_and_resumes_at_t_g_1(run_dir, tmp_path):
+    """Weights saved before session 28 hold no branches.template_temperature: they load, and
+    resume, with the paper's T_G = 1 (checkpoints.with_later_buffers), what they computed."""
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    del ckpt["model"]["branches.template_temperature"]
+    del ckpt["config"]["template_temperature_from_era"], ckpt["config"]["template_temperature"]
+    torch.save(ckpt, tmp_path / "checkpoint.pt")
+    model, cfg, _ = load_checkpoint(str(tmp_path / "checkpoint.pt"))
+    assert torch.equal(model.branches.template_temperature, torch.tensor(1.0))
+    assert cfg.template_temperature_from_era == 0
+    assert trainer.main(TINY_ARGS + ["--out", str(tmp_path), "--resume", "--eras", "3"]) == 0

@@ -567,6 +567,33 @@ def test_existence_temperature_changes_training_from_its_era_on_only(tmp_path, t
     assert torch.equal(sharp.model.encoder.existence_temperature, kept_t)
 
 
+def test_template_temperature_takes_over_from_its_era_on():
+    cfg = TrainConfig(template_temperature=0.25, template_temperature_from_era=3)
+    assert [cfg.era_template_temperature(e) for e in range(4)] == [1.0, 1.0, 0.25, 0.25]
+    never = TrainConfig(template_temperature_from_era=0)
+    assert [never.era_template_temperature(e) for e in range(12)] == [1.0] * 12  # 0 = never
+    for bad in (dict(template_temperature=0.0), dict(template_temperature=float("inf")),
+                dict(template_temperature_from_era=-1)):
+        with pytest.raises(ValueError, match="--template-temperature"):
+            TrainConfig(**bad).validate()
+
+
+def test_template_temperature_changes_training_from_its_era_on_only(tmp_path, tiny_data):
+    """The same run with and without the late template temperature: era 1 bit-identical, era
+    2 not; each era's history says its T_G, and the kept weights carry the T_G they trained with."""
+    sharp_from = lambda era: dict(template_temperature=0.5, template_temperature_from_era=era)
+    (plain, plain_first), (sharp, sharp_first) = two_eras_each(tmp_path, tiny_data, {
+        "plain": sharp_from(0), "sharp": sharp_from(2)})
+    assert all(torch.equal(plain_first[k], sharp_first[k]) for k in plain_first)
+    assert plain.history[0]["losses"] == sharp.history[0]["losses"]
+    assert plain.history[1]["losses"]["loss"] != sharp.history[1]["losses"]["loss"]
+    assert [r["template_temperature"] for r in plain.history] == [1.0, 1.0]
+    assert [r["template_temperature"] for r in sharp.history] == [1.0, 0.5]
+    kept = torch.tensor(0.5 if sharp.history[1]["decision"] == "keep" else 1.0)  # a revert: era 1's
+    assert torch.equal(sharp.kept_state["branches.template_temperature"], kept)
+    assert torch.equal(sharp.model.branches.template_temperature, kept)
+
+
 def test_the_eras_adam_updates_the_weights_as_a_plain_adam_does():
     """trainer.new_optimizer (Adam with foreach=True, faster on the CPU) against
     torch.optim.Adam's default per-tensor loop: the same weights to the bit after 5 steps."""
