@@ -223,8 +223,9 @@ class TrainConfig:
     # scores label, with every template's flat top lifted towards 1 and its 0.5 level set
     # where it was. The aim: where two parts meet, the part whose template tops out higher
     # takes the shared cells (the seat takes the tops of the legs). Off by default: from era 9
-    # on, 6 chair seeds moved by +0.003 on average at T_G = 0.5 (two fell) and by -0.012 at
-    # 0.25, and tables and lamps fell (README, "What was tried", session 28).
+    # on at T_G = 0.5, nine chair seeds moved by -0.001 on average (six seeds had shown
+    # +0.003), at 0.25 six seeds by -0.012, and three table seeds by -0.046 (README, "What
+    # was tried", session 28).
     template_temperature_from_era: int = 0
     template_temperature: float = 0.5  # T_G of those eras; 0.5 maps a top of 0.90 to 0.988, 0.75 to 0.90
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
