@@ -531,27 +531,18 @@ def test_a_chair_checkpoint_from_before_the_late_gamma_reads_as_one_gamma(run_di
     assert (cfg.late_gamma_from_era, cfg.late_gamma) == (0, 0.01)
 
 
-def test_a_checkpoint_from_before_the_existence_temperature_loads_and_resumes_at_t_1(run_dir, tmp_path):
-    """Weights saved before session 26 hold no encoder.existence_temperature: they load, and
-    resume, with the release's T_i = 1 (checkpoints.with_later_buffers), what they computed."""
+@pytest.mark.parametrize("buffer, name, released", [
+    ("encoder.existence_temperature", "existence_temperature", lambda cfg: torch.ones(cfg.branches)),
+    ("branches.template_temperature", "template_temperature", lambda cfg: torch.tensor(1.0))])
+def test_a_checkpoint_from_before_a_temperature_loads_and_resumes_at_1(run_dir, tmp_path, buffer, name, released):
+    """Weights saved before session 26 hold no encoder.existence_temperature (T_i), before
+    session 28 no branches.template_temperature (T_G): they load, and resume, with the
+    release's and the paper's 1 (checkpoints.with_later_buffers), what they computed."""
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    del ckpt["model"]["encoder.existence_temperature"]
-    del ckpt["config"]["existence_temperature_from_era"], ckpt["config"]["existence_temperature"]
+    del ckpt["model"][buffer]
+    del ckpt["config"][f"{name}_from_era"], ckpt["config"][name]
     torch.save(ckpt, tmp_path / "checkpoint.pt")
     model, cfg, _ = load_checkpoint(str(tmp_path / "checkpoint.pt"))
-    assert torch.equal(model.encoder.existence_temperature, torch.ones(cfg.branches))
-    assert cfg.existence_temperature_from_era == 0
-    assert trainer.main(TINY_ARGS + ["--out", str(tmp_path), "--resume", "--eras", "3"]) == 0
-
-
-def test_a_checkpoint_from_before_the_template_temperature_loads_and_resumes_at_t_g_1(run_dir, tmp_path):
-    """Weights saved before session 28 hold no branches.template_temperature: they load, and
-    resume, with the paper's T_G = 1 (checkpoints.with_later_buffers), what they computed."""
-    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    del ckpt["model"]["branches.template_temperature"]
-    del ckpt["config"]["template_temperature_from_era"], ckpt["config"]["template_temperature"]
-    torch.save(ckpt, tmp_path / "checkpoint.pt")
-    model, cfg, _ = load_checkpoint(str(tmp_path / "checkpoint.pt"))
-    assert torch.equal(model.branches.template_temperature, torch.tensor(1.0))
-    assert cfg.template_temperature_from_era == 0
+    assert torch.equal(model.state_dict()[buffer], released(cfg))
+    assert getattr(cfg, f"{name}_from_era") == 0
     assert trainer.main(TINY_ARGS + ["--out", str(tmp_path), "--resume", "--eras", "3"]) == 0

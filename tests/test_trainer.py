@@ -513,14 +513,16 @@ def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
     assert [r["gamma"] for r in late.history] == [0.002, 2.0]
 
 
-def test_existence_temperature_takes_over_from_its_era_on():
-    cfg = TrainConfig(existence_temperature=0.5, existence_temperature_from_era=3)
-    assert [cfg.era_existence_temperature(e) for e in range(4)] == [1.0, 1.0, 0.5, 0.5]
-    never = TrainConfig(existence_temperature_from_era=0)
-    assert [never.era_existence_temperature(e) for e in range(12)] == [1.0] * 12  # 0 = never
-    for bad in (dict(existence_temperature=0.0), dict(existence_temperature=float("nan")),
-                dict(existence_temperature_from_era=-1)):
-        with pytest.raises(ValueError, match="--existence-temperature"):
+@pytest.mark.parametrize("name", ["existence_temperature", "template_temperature"])
+def test_a_late_temperature_takes_over_from_its_era_on(name):
+    """T of P_i (existence) and T_G of G_i (template): 1 before their era, theirs from it on."""
+    era_value = lambda cfg, era: getattr(cfg, f"era_{name}")(era)
+    cfg = TrainConfig(**{name: 0.5, f"{name}_from_era": 3})
+    assert [era_value(cfg, e) for e in range(4)] == [1.0, 1.0, 0.5, 0.5]
+    never = TrainConfig(**{f"{name}_from_era": 0})
+    assert [era_value(never, e) for e in range(12)] == [1.0] * 12  # 0 = never
+    for bad in ({name: 0.0}, {name: float("nan")}, {name: float("inf")}, {f"{name}_from_era": -1}):
+        with pytest.raises(ValueError, match="--" + name.replace("_", "-")):
             TrainConfig(**bad).validate()
 
 
@@ -565,17 +567,6 @@ def test_existence_temperature_changes_training_from_its_era_on_only(tmp_path, t
     assert sharp.history[1]["revived"]  # the oldest branch at least
     assert torch.equal(sharp.kept_state["encoder.existence_temperature"], kept_t)
     assert torch.equal(sharp.model.encoder.existence_temperature, kept_t)
-
-
-def test_template_temperature_takes_over_from_its_era_on():
-    cfg = TrainConfig(template_temperature=0.25, template_temperature_from_era=3)
-    assert [cfg.era_template_temperature(e) for e in range(4)] == [1.0, 1.0, 0.25, 0.25]
-    never = TrainConfig(template_temperature_from_era=0)
-    assert [never.era_template_temperature(e) for e in range(12)] == [1.0] * 12  # 0 = never
-    for bad in (dict(template_temperature=0.0), dict(template_temperature=float("inf")),
-                dict(template_temperature_from_era=-1)):
-        with pytest.raises(ValueError, match="--template-temperature"):
-            TrainConfig(**bad).validate()
 
 
 def test_template_temperature_changes_training_from_its_era_on_only(tmp_path, tiny_data):
