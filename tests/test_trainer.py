@@ -499,15 +499,22 @@ def two_eras_each(tmp_path, tiny_data, settings: dict[str, dict]) -> list[tuple]
     return runs
 
 
+def assert_era_1_same_then_apart(plain: tuple, changed: tuple) -> None:
+    """Two `two_eras_each` runs whose settings differ from era 2 on: bit-identical weights and
+    losses after era 1, other losses in era 2."""
+    (a, a_first), (b, b_first) = plain, changed
+    assert all(torch.equal(a_first[k], b_first[k]) for k in a_first)
+    assert a.history[0]["losses"] == b.history[0]["losses"]
+    assert a.history[1]["losses"]["loss"] != b.history[1]["losses"]["loss"]
+
+
 def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
     """The same run with and without a late gamma: era 1 bit-identical, era 2 not (its
     L_sparse weighs 1000x more), and each era's history says which gamma it trained with."""
     (plain, plain_first), (late, late_first) = two_eras_each(tmp_path, tiny_data, {
         "plain": dict(late_gamma=2.0, late_gamma_from_era=0),
         "late": dict(late_gamma=2.0, late_gamma_from_era=2)})
-    assert all(torch.equal(plain_first[k], late_first[k]) for k in plain_first)
-    assert plain.history[0]["losses"] == late.history[0]["losses"]
-    assert plain.history[1]["losses"]["loss"] != late.history[1]["losses"]["loss"]
+    assert_era_1_same_then_apart((plain, plain_first), (late, late_first))
     assert not all(torch.equal(v, late.model.state_dict()[k]) for k, v in plain.model.state_dict().items())
     assert [r["gamma"] for r in plain.history] == [0.002, 0.002]
     assert [r["gamma"] for r in late.history] == [0.002, 2.0]
@@ -555,9 +562,7 @@ def test_existence_temperature_changes_training_from_its_era_on_only(tmp_path, t
                                   dead_threshold=0.0)  # only the oldest revives
     (plain, plain_first), (sharp, sharp_first) = two_eras_each(tmp_path, tiny_data, {
         "plain": sharp_from(0), "sharp": sharp_from(2)})
-    assert all(torch.equal(plain_first[k], sharp_first[k]) for k in plain_first)
-    assert plain.history[0]["losses"] == sharp.history[0]["losses"]
-    assert plain.history[1]["losses"]["loss"] != sharp.history[1]["losses"]["loss"]
+    assert_era_1_same_then_apart((plain, plain_first), (sharp, sharp_first))
     assert [r["existence_temperature"] for r in plain.history] == [1.0, 1.0]
     assert [r["existence_temperature"] for r in sharp.history] == [1.0, 0.25]
     kept_t = torch.ones(sharp.cfg.branches)  # a revert restores era 1's
@@ -575,9 +580,7 @@ def test_template_temperature_changes_training_from_its_era_on_only(tmp_path, ti
     sharp_from = lambda era: dict(template_temperature=0.5, template_temperature_from_era=era)
     (plain, plain_first), (sharp, sharp_first) = two_eras_each(tmp_path, tiny_data, {
         "plain": sharp_from(0), "sharp": sharp_from(2)})
-    assert all(torch.equal(plain_first[k], sharp_first[k]) for k in plain_first)
-    assert plain.history[0]["losses"] == sharp.history[0]["losses"]
-    assert plain.history[1]["losses"]["loss"] != sharp.history[1]["losses"]["loss"]
+    assert_era_1_same_then_apart((plain, plain_first), (sharp, sharp_first))
     assert [r["template_temperature"] for r in plain.history] == [1.0, 1.0]
     assert [r["template_temperature"] for r in sharp.history] == [1.0, 0.5]
     kept = torch.tensor(0.5 if sharp.history[1]["decision"] == "keep" else 1.0)  # a revert: era 1's
