@@ -395,7 +395,8 @@ class TrainConfig:
 
 # What a run whose config.json (or checkpoint) predates a field did, where that differs from
 # the field's default now: such runs trained in float32, with one gamma throughout and the
-# release's existence P_i and templates G_i (temperatures 1).
+# release's existence P_i (temperature 1). (The template temperature's default, 0 = never,
+# is already what older runs did.)
 BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.
