@@ -135,16 +135,21 @@ RESUME_KEYS = ("era", "step", "ages", "kept_iou", "existence_rate", "history", "
                "rng_batches")
 
 
+# Buffers the model gained after checkpoints were first written, each with the value a model
+# from before it computed with: the existence temperatures T_i at the release's 1 (session
+# 26) and the template temperature T_G at the paper's 1 (session 28).
+LATER_BUFFERS = {
+    "encoder.existence_temperature": lambda cfg: torch.full((cfg.branches,), RELEASE_EXISTENCE_TEMPERATURE),
+    "branches.template_temperature": lambda cfg: torch.tensor(RELEASE_TEMPLATE_TEMPERATURE),
+}
+
+
 def with_later_buffers(state, cfg: TrainConfig):
-    """Weights saved before a buffer of the model existed, with that buffer as such a model
-    computed: the existence temperatures T_i at the release's 1 (session 26) and the template
-    temperature T_G at the paper's 1 (session 28)."""
-    if isinstance(state, dict) and "encoder.existence_temperature" not in state:
-        state = {**state, "encoder.existence_temperature":
-                 torch.full((cfg.branches,), RELEASE_EXISTENCE_TEMPERATURE)}
-    if isinstance(state, dict) and "branches.template_temperature" not in state:
-        state = {**state, "branches.template_temperature": torch.tensor(RELEASE_TEMPLATE_TEMPERATURE)}
-    return state
+    """Weights saved before a buffer of LATER_BUFFERS existed, with that buffer as such a
+    model computed."""
+    if not isinstance(state, dict):
+        return state
+    return {**state, **{name: make(cfg) for name, make in LATER_BUFFERS.items() if name not in state}}
 
 
 def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig, dict]:
