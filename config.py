@@ -123,7 +123,7 @@ CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9),
 }
 NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # tables, lamps, the paper's data
-                            existence_temperature_from_era=0)
+                            existence_temperature_from_era=0, inside_clamp_from_era=0)
 
 
 def category_settings(category: str | None) -> dict:
@@ -228,6 +228,17 @@ class TrainConfig:
     # was tried", session 28).
     template_temperature_from_era: int = 0
     template_temperature: float = 0.5  # T_G of those eras; 0.5 maps a top of 0.90 to 0.988, 0.75 to 0.90
+    # Not in the paper or the release: from era `inside_clamp_from_era` on (1-based; 0 =
+    # never) Eq. 2-3 penalise an inside point only below 1 - `inside_clamp` (O_sum still above
+    # 1 too), the mirror of the release's outside clamp (losses.py). Each template levels off
+    # at a top of its own below 1, and where two parts fill the same cells Eq. 2's squared
+    # error let the part with the higher top (the chair's seat) explain them at less loss,
+    # so it took the tops of the legs; at or above 1 - c no part gains by taking a cell
+    # (README, "Which side of a boundary the shared cells go to"). None (the default) = the
+    # toy category's choice, CATEGORY_SETTINGS: from era 9 on for chairs, never for the rest
+    # and for the paper's data.
+    inside_clamp_from_era: int | None = None
+    inside_clamp: float = 0.1  # c of those eras: an inside O at 0.9 or more is explained
     alpha: float = ALPHA  # weight of L_recon^max; paper: 0.1 (0 = the ablation's B_S)
     sum_weight: float = SUM_WEIGHT  # weight of L_recon^sum; Eq. 6: 1 (0 = the ablation's B_M)
     beta: float = BETA  # weight of L_deform; paper: 100
@@ -336,6 +347,11 @@ class TrainConfig:
             return self.template_temperature
         return RELEASE_TEMPLATE_TEMPERATURE
 
+    def era_inside_clamp(self, era: int) -> float | None:
+        """The inside clamp of era `era` (0-based): `inside_clamp` from `inside_clamp_from_era`
+        on, else None (the paper's plain squared error inside)."""
+        return self.inside_clamp if from_era_on(self.inside_clamp_from_era, era) else None
+
     def validate(self) -> None:
         positive = ["n_train", "n_test", "points_per_shape", "branches", "hidden", "encoder_width",
                     "iters_per_era", "eras", "batch_size", "iou_points_per_shape"]
@@ -343,7 +359,8 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
         for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "late_gamma_from_era",
-                     "existence_temperature_from_era", "template_temperature_from_era"]:
+                     "existence_temperature_from_era", "template_temperature_from_era",
+                     "inside_clamp_from_era"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
         for name in ["gamma", "late_gamma", "alpha", "beta", "sum_weight", "affine_weight"]:
@@ -367,6 +384,8 @@ class TrainConfig:
             raise ValueError(f"--dead-threshold must be in [0, 1], got {self.dead_threshold}")
         if self.outside_clamp is not None and not 0 <= self.outside_clamp < 1:  # an occupancy
             raise ValueError(f"--outside-clamp must be in [0, 1) or 'none', got {self.outside_clamp}")
+        if not 0 < self.inside_clamp < 1:  # a shortfall of an occupancy below 1
+            raise ValueError(f"--inside-clamp must be in (0, 1), got {self.inside_clamp}")
         for name in ("voxel_resolution", "sample_resolution", "fine_resolution"):
             if getattr(self, name) not in (16, 32, 64):
                 raise ValueError(f"{option(name)} must be 16, 32 or 64, got {getattr(self, name)}")

@@ -17,6 +17,14 @@ named option, off by default here (the trainer turns two of them on: `config.py`
 - `affine_loss`: the mean square of A_i - [I | 0], which keeps every part near its
   template's own place (weight `affine_weight`, 0 in the paper and by default in the release).
 
+And one that is in neither the paper nor the release, also off by default (the chair's
+category settings turn it on for its last eras, `config.py`'s `inside_clamp_from_era`):
+
+- `inside_clamp`: inside points are penalised only below 1 - c (and O_sum still above 1),
+  the mirror of the release's outside clamp. Where two parts fill the same cell, the part
+  whose template tops out higher no longer explains it at less loss (README, "Which side
+  of a boundary the shared cells go to").
+
 Shape legend: B shapes, N branches, P points.
 """
 from __future__ import annotations
@@ -36,27 +44,35 @@ RELEASE_WARMUP_START = 0.001  # NOTE(official code): regularisers start each era
 RELEASE_WARMUP_STAGES = 10  # NOTE(official code): ...and step up over the era's 10 epochs
 
 
-def _squared_error(o: torch.Tensor, target: torch.Tensor, outside_clamp: float | None) -> torch.Tensor:
-    """(O(p) - V[p])^2, or with the release's clamp: (1 - O)^2 inside, max(O, c)^2 outside."""
-    if outside_clamp is None:
+def _squared_error(o: torch.Tensor, target: torch.Tensor, outside_clamp: float | None,
+                   inside_clamp: float | None = None) -> torch.Tensor:
+    """(O(p) - V[p])^2, or with the release's clamp: (1 - O)^2 inside, max(O, c)^2 outside;
+    with an inside clamp c': inside, only the shortfall below 1 - c' and the excess above 1."""
+    if outside_clamp is None and inside_clamp is None:
         return (o - target) ** 2
-    # NOTE(official code): an outside point predicted below `outside_clamp` gets no gradient.
     inside = target > 0.5
-    return torch.where(inside, (1.0 - o) ** 2, o.clamp(min=outside_clamp) ** 2)
+    # NOTE(official code): an outside point predicted below `outside_clamp` gets no gradient.
+    outside_error = (o - target) ** 2 if outside_clamp is None else o.clamp(min=outside_clamp) ** 2
+    if inside_clamp is None:
+        inside_error = (1.0 - o) ** 2
+    else:  # not in the paper or the release: an inside point at 1 - c' or more gets no gradient
+        # (an O_sum above 1, two parts in one place, is penalised as in Eq. 2)
+        inside_error = torch.relu((1.0 - inside_clamp) - o) ** 2 + torch.relu(o - 1.0) ** 2
+    return torch.where(inside, inside_error, outside_error)
 
 
 def recon_sum_loss(o_sum: torch.Tensor, target: torch.Tensor,
-                   outside_clamp: float | None = None) -> torch.Tensor:
+                   outside_clamp: float | None = None, inside_clamp: float | None = None) -> torch.Tensor:
     """o_sum, target: (B, P)."""
     # Eq. (2): L_recon^sum = E_p (O_sum(p) - V[p])^2
-    return _squared_error(o_sum, target, outside_clamp).mean()
+    return _squared_error(o_sum, target, outside_clamp, inside_clamp).mean()
 
 
 def recon_max_loss(o_max: torch.Tensor, target: torch.Tensor,
-                   outside_clamp: float | None = None) -> torch.Tensor:
+                   outside_clamp: float | None = None, inside_clamp: float | None = None) -> torch.Tensor:
     """o_max, target: (B, P)."""
     # Eq. (3): L_recon^max = E_p (O_max(p) - V[p])^2
-    return _squared_error(o_max, target, outside_clamp).mean()
+    return _squared_error(o_max, target, outside_clamp, inside_clamp).mean()
 
 
 def deform_loss(offsets: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
@@ -101,7 +117,7 @@ def era_warmup_weight(step_in_era: int, era_length: int) -> float:
 def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
                offsets: torch.Tensor, existence: torch.Tensor, *, gamma: float,
                alpha: float = ALPHA, beta: float = BETA, outside_clamp: float | None = None,
-               deform_weight: torch.Tensor | None = None, regulariser_scale: float = 1.0,
+               inside_clamp: float | None = None, deform_weight: torch.Tensor | None = None, regulariser_scale: float = 1.0,
                sum_weight: float = SUM_WEIGHT, affine_offset: torch.Tensor | None = None,
                affine_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     """Eq. 6 and its terms (as floats, for logging).
@@ -111,10 +127,11 @@ def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
     B_M). All terms are still computed and logged whatever their weight; `affine_offset`
     (A_i - [I | 0], none in a model without A_i) adds the release's `affine_loss` term,
     weighted by `affine_weight` (0 = the paper) and scaled like beta and gamma.
+    `outside_clamp` and `inside_clamp` (None = the paper) change both reconstruction terms.
     """
     terms = {
-        "recon_sum": recon_sum_loss(o_sum, target, outside_clamp),
-        "recon_max": recon_max_loss(o_max, target, outside_clamp),
+        "recon_sum": recon_sum_loss(o_sum, target, outside_clamp, inside_clamp),
+        "recon_max": recon_max_loss(o_max, target, outside_clamp, inside_clamp),
         "deform": deform_loss(offsets, deform_weight),
         "sparse": sparsity_loss(existence),
     }

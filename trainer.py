@@ -309,6 +309,7 @@ class Trainer:
             self.ages[i] = 0
         optimizer = new_optimizer(model, cfg.lr)  # a fresh Adam per era (release)
         gamma = cfg.era_gamma(self.era)  # cfg.gamma, or cfg.late_gamma in the late eras
+        inside_clamp = cfg.era_inside_clamp(self.era)  # None (the paper), or c in the late eras
         sums: dict[str, float] = {}  # per term of Eq. 6 (and the affine term when A_i exists)
         average = WeightAverage(model, cfg.weight_average) if cfg.weight_average else None
         for k in range(cfg.iters_per_era):
@@ -322,7 +323,7 @@ class Trainer:
             loss, terms = total_loss(
                 out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=gamma,
                 alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp,
-                deform_weight=out.template_occupancy if cfg.mask_offsets else None,
+                inside_clamp=inside_clamp, deform_weight=out.template_occupancy if cfg.mask_offsets else None,
                 regulariser_scale=scale, sum_weight=cfg.sum_weight,
                 affine_offset=out.affine_offset, affine_weight=cfg.affine_weight)
             loss_value = loss.item()  # one sync per step, needed for the era's mean anyway
@@ -365,7 +366,7 @@ class Trainer:
                   "kept_iou": self.kept_iou, "decision": decision,
                   "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
                   "gamma": gamma, "existence_temperature": temperature,
-                  "template_temperature": template_temperature,
+                  "template_temperature": template_temperature, "inside_clamp": inside_clamp,
                   "revived": revived, "dead": dead, "ages": list(self.ages),
                   "existence_rate": [round(r, 4) for r in rate.tolist()],
                   "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
@@ -428,6 +429,7 @@ class Trainer:
                   + (f" (gamma {r['gamma']})" if cfg.late_gamma_from_era else "")
                   + (f" (T {r['existence_temperature']:g})" if cfg.existence_temperature_from_era else "")
                   + (f" (T_G {r['template_temperature']:g})" if cfg.template_temperature_from_era else "")
+                  + (f" (inside clamp {r['inside_clamp'] or 'off'})" if cfg.inside_clamp_from_era else "")
                   + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
                   + f" | alive "
                   f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "

@@ -30,6 +30,29 @@ def test_clamp_gives_no_gradient_below_the_floor():
     assert o.grad[0, 0].item() == 0.0 and o.grad[0, 1].item() > 0.0
 
 
+def test_inside_clamp_penalises_only_below_1_minus_c_and_o_sum_above_1():
+    # inside clamp 0.1, by hand: inside 0.5 -> (0.9 - 0.5)^2 = .16; inside 0.95 -> 0 (at or
+    # above 0.9); inside 1.5 (two parts overlap) -> (1.5 - 1)^2 = .25; outside 0.3 -> .09
+    o_sum, target = t([[0.5, 0.95, 1.5, 0.3]]), t([[1, 1, 1, 0]])
+    assert recon_sum_loss(o_sum, target, inside_clamp=0.1).item() == pytest.approx(0.5 / 4)
+    assert recon_sum_loss(o_sum, target).item() == pytest.approx(0.5925 / 4)  # the paper's Eq. 2
+    # Eq. 3's O_max: 0.92 and 0.9 are inside the clamp, 0.6 is short by 0.3
+    o_max, target = t([[0.92, 0.9, 0.6]]), t([[1, 1, 1]])
+    assert recon_max_loss(o_max, target, inside_clamp=0.1).item() == pytest.approx(0.09 / 3)
+    # with the release's outside clamp too: outside 0.05 -> max(.05, .1)^2 = .01, 0.3 -> .09
+    o, target = t([[0.05, 0.3, 0.95]]), t([[0, 0, 1]])
+    assert recon_max_loss(o, target, outside_clamp=0.1, inside_clamp=0.1).item() == pytest.approx(0.1 / 3)
+
+
+def test_inside_clamp_gives_no_gradient_on_a_covered_inside_point_and_0_is_the_paper():
+    o = t([[0.5, 0.95, 1.5]]).requires_grad_()
+    recon_sum_loss(o, t([[1, 1, 1]]), inside_clamp=0.1).backward()
+    # d/dO of mean: 2 (O - 0.9) / 3 below, 0 in [0.9, 1], 2 (O - 1) / 3 above
+    assert o.grad[0].tolist() == pytest.approx([2 * -0.4 / 3, 0.0, 2 * 0.5 / 3])
+    o, target = t([[0.2, 0.97, 1.3, 0.4]]), t([[1, 1, 1, 0]])
+    assert torch.equal(recon_sum_loss(o, target, inside_clamp=0.0), recon_sum_loss(o, target))
+
+
 def test_deform_loss_is_mean_over_points_and_branches_of_squared_norm():
     # (B=1, N=2, P=2, 3): squared norms 1, 4 | 0, 3  -> mean 2
     offsets = t([[[[1, 0, 0], [0, 2, 0]], [[0, 0, 0], [1, 1, 1]]]])

@@ -588,6 +588,30 @@ def test_template_temperature_changes_training_from_its_era_on_only(tmp_path, ti
     assert torch.equal(sharp.model.branches.template_temperature, kept)
 
 
+def test_the_inside_clamp_takes_over_from_its_era_on_and_refuses_bad_values():
+    """c of Eq. 2-3's inside points: None (the paper) before its era, c from it on, never at 0."""
+    cfg = TrainConfig(inside_clamp=0.2, inside_clamp_from_era=3)
+    assert [cfg.era_inside_clamp(e) for e in range(4)] == [None, None, 0.2, 0.2]
+    never = TrainConfig(inside_clamp_from_era=0)
+    assert [never.era_inside_clamp(e) for e in range(12)] == [None] * 12
+    for bad in ({"inside_clamp": 0.0}, {"inside_clamp": 1.0}, {"inside_clamp": float("nan")},
+                {"inside_clamp_from_era": -1}):
+        with pytest.raises(ValueError, match="--inside-clamp"):
+            TrainConfig(**bad).validate()
+
+
+def test_inside_clamp_changes_training_from_its_era_on_only(tmp_path, tiny_data):
+    """The same run with and without the late inside clamp: era 1 bit-identical, era 2 not,
+    and each era's history says which clamp it trained with."""
+    clamp_from = lambda era: dict(inside_clamp=0.1, inside_clamp_from_era=era)
+    plain, clamped = two_eras_each(tmp_path, tiny_data, {"plain": clamp_from(0), "clamped": clamp_from(2)})
+    assert_era_1_same_then_apart(plain, clamped)
+    assert [r["inside_clamp"] for r in plain[0].history] == [None, None]
+    assert [r["inside_clamp"] for r in clamped[0].history] == [None, 0.1]
+    # the clamp forgives inside points at 0.9 or more, so era 2's reconstruction terms fall
+    assert clamped[0].history[1]["losses"]["recon_sum"] < plain[0].history[1]["losses"]["recon_sum"]
+
+
 def test_the_eras_adam_updates_the_weights_as_a_plain_adam_does():
     """trainer.new_optimizer (Adam with foreach=True, faster on the CPU) against
     torch.optim.Adam's default per-tensor loop: the same weights to the bit after 5 steps."""
