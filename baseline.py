@@ -15,6 +15,13 @@ taking a surface point, ties at random) mislabels points near where parts meet. 
 max-pooled cells every part grows by up to a cell, so such points are a coin flip. No
 DAE-Net run at that resolution can be expected above this number.
 
+The one-owner ceiling (`owners`): the same learner, but every cell that two parts fill is
+kept by one of them only. That is what Eq. 2 asks of DAE-Net, whose O_sum = sum_i O_i is
+penalised above 1 where two branches are both on; the other part's occupancy then falls
+off from the cell before, and the owner also takes the points on the far side of the
+shared cell's centre. Which part owns the shared cells moves the score: a run that gives
+them to the right part scores closer to the first ceiling.
+
 Fed by: a `ShapeSet` (`toy_data.py`, `paper_data.py`) with labelled surface points.
 Consumed by: `toy_data.py`'s summary, the README's tables, `evaluate.py`'s report.
 """
@@ -126,6 +133,17 @@ def part_grids(prims, n_parts: int, resolution: int, cells: str = "max") -> np.n
     return grids
 
 
+def one_owner_per_cell(grids: np.ndarray, order) -> np.ndarray:
+    """A copy of `grids` (K, R, R, R) in which every cell that several parts fill (> 0.5) is
+    kept by the first of them in `order` (part indices) and emptied in the others."""
+    grids = grids.copy()
+    owned = np.zeros(grids.shape[1:], dtype=bool)
+    for k in order:
+        grids[k][owned] = 0.0
+        owned |= grids[k] > 0.5
+    return grids
+
+
 def ideal_labels(grids: np.ndarray, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(Q,) for each point (Q, 3) in [-0.5, 0.5]^3 the part whose grid (K, R, R, R), trilinearly
     interpolated between cell centres (empty beyond the outer ones), is highest."""
@@ -139,15 +157,22 @@ def ideal_labels(grids: np.ndarray, points: np.ndarray, rng: np.random.Generator
 
 
 def resolution_ceiling(category: str, n_shapes: int = 100, resolution: int = 16,
-                       cells: str = "max", split: str = "test", seed: int = 0) -> float:
+                       cells: str = "max", split: str = "test", seed: int = 0,
+                       owners=None) -> float:
     """The mIoU of `ideal_labels` on a toy split's labelled surface points, each part's cells
     filled by `cells` at `resolution`: the points a run with `--sample-resolution resolution`
-    is scored on (make_toy_set's defaults otherwise, as `trainer.load_data` calls it)."""
+    is scored on (make_toy_set's defaults otherwise, as `trainer.load_data` calls it).
+    `owners`: None = every part keeps all its cells; "random" = each cell two parts fill is
+    kept by one (`one_owner_per_cell`, the parts in a random order per shape); a sequence of
+    part indices = kept by the first of them in that order, in every shape."""
     shapes = make_toy_set(category, split, n_shapes, seed, sample_resolution=resolution, cells=cells)
     stream, n_parts = shape_stream(category, split, seed), len(CATEGORIES[category])
     rng = np.random.default_rng(seed)
     predicted = []
     for i, points in enumerate(shapes.surface_points):
         prims, _ = draw_shape(category, np.random.default_rng([*stream, i]))
-        predicted.append(ideal_labels(part_grids(prims, n_parts, resolution, cells), points, rng))
+        grids = part_grids(prims, n_parts, resolution, cells)
+        if owners is not None:
+            grids = one_owner_per_cell(grids, rng.permutation(n_parts) if owners == "random" else owners)
+        predicted.append(ideal_labels(grids, points, rng))
     return mean_iou(predicted, shapes.surface_labels, n_parts)

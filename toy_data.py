@@ -428,6 +428,9 @@ def _summary(with_baseline):
             print(f"  resolution ceiling at {R}^3 (an ideal learner of each part's cells, "
                   f"baseline.resolution_ceiling): " + ", ".join(
                       f"{ceilings[rule]:.3f} with {rule} cells" for rule in CELL_RULES))
+            one_owner = resolution_ceiling(category, TrainConfig.n_test, R, owners="random")
+            print(f"  one-owner ceiling at {R}^3 (the same with each cell two parts fill kept by "
+                  f"one of them, as Eq. 2 asks; baseline.one_owner_per_cell): {one_owner:.3f}")
 
 
 if __name__ == "__main__":

@@ -72,8 +72,22 @@ def test_a_fraction_learner_gives_it_to_the_part_it_is_on():
     assert labels.tolist() == [0, 1, 0]
 
 
+def test_one_owner_per_cell_gives_the_shared_cell_and_the_point_beyond_it_to_the_owner():
+    grids = ev.one_owner_per_cell(ev.part_grids(STACK, 2, 16, "max"), order=[0, 1])
+    assert grids[:, 8, 8, 8].tolist() == [1, 0] and grids[:, 8, 9, 8].tolist() == [0, 1]
+    # at the third point, part 0: 0.94 * 1 + 0.06 * 0; part 1: 0.94 * 0 + 0.06 * 1
+    assert ev.ideal_labels(grids, SIDE_POINTS, np.random.default_rng(0)).tolist() == [0, 1, 0]
+    grids = ev.one_owner_per_cell(ev.part_grids(STACK, 2, 16, "max"), order=[1, 0])
+    assert grids[:, 8, 8, 8].tolist() == [0, 1]
+    assert ev.ideal_labels(grids, SIDE_POINTS, np.random.default_rng(0)).tolist() == [0, 1, 1]
+
+
 def test_the_ceiling_of_toy_chairs_is_below_one_and_higher_with_fractions():
     by_max = ev.resolution_ceiling("chair", n_shapes=6, cells="max")
     by_fraction = ev.resolution_ceiling("chair", n_shapes=6, cells="fraction")
     assert 0.5 < by_max < by_fraction < 1  # parts meet in every chair
     assert ev.resolution_ceiling("chair", n_shapes=6, cells="max") == by_max  # seeded ties
+    one_owner = ev.resolution_ceiling("chair", n_shapes=6, cells="max", owners="random")
+    assert 0.5 < one_owner < by_max  # losing the shared cells costs one part the points beyond them
+    seat_first = ev.resolution_ceiling("chair", n_shapes=6, cells="max", owners=[0, 1, 2, 3])
+    assert seat_first != one_owner
