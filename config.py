@@ -118,9 +118,16 @@ def from_era_on(start: int, era: int) -> bool:
 # 0.004-0.008), and the main job's own draw by 0.025 (README, "What was tried", session 27).
 # On tables and lamps (3 seeds each, the same way) it lowered the means (-0.021, -0.003;
 # table seed 0 fell into the pedestal-shelf minimum), so they keep the release's P_i.
+# And chairs train their last three eras with an inside clamp of 0.1 (not in the paper or
+# the release): continued from the same era-8 runs, 9 seeds in bfloat16, it lifted the
+# chair's mean by 0.006 (8 of the 9 seeds) and the main job's own draw by 0.016, as the
+# seat took fewer of the cells it shares with the legs, back and arms (README, "What was
+# tried", session 29). On tables (3 seeds) it lowered the mean by 0.022, on lamps it moved
+# it by +0.001, so they keep the paper's squared error.
 LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
 CATEGORY_SETTINGS: dict[str, dict] = {
-    "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9),
+    "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9,
+                  inside_clamp_from_era=9),
 }
 NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # tables, lamps, the paper's data
                             existence_temperature_from_era=0, inside_clamp_from_era=0)
@@ -413,9 +420,9 @@ class TrainConfig:
 
 
 # What a run whose config.json (or checkpoint) predates a field did, where that differs from
-# the field's default now: such runs trained in float32, with one gamma throughout and the
-# release's existence P_i (temperature 1). (The template temperature's default, 0 = never,
-# is already what older runs did.)
+# the field's default now: such runs trained in float32, with one gamma throughout, the
+# release's existence P_i (temperature 1) and the paper's squared error inside (no inside
+# clamp). (The template temperature's default, 0 = never, is already what older runs did.)
 BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.

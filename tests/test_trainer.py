@@ -600,6 +600,21 @@ def test_the_inside_clamp_takes_over_from_its_era_on_and_refuses_bad_values():
             TrainConfig(**bad).validate()
 
 
+def test_only_the_chair_chooses_an_inside_clamp():
+    """The chair's own choice (config.CATEGORY_SETTINGS): c = 0.1 from era 9 on; the table,
+    the lamp and the paper's data keep the paper's squared error; a value given always wins."""
+    def clamps(cfg):
+        return [cfg.era_inside_clamp(e) for e in (0, 7, 8, 10)]  # eras 1, 8, 9 and 11
+    chair = [None, None, 0.1, 0.1]
+    assert clamps(TrainConfig()) == clamps(config.parse_args([])[0]) == chair
+    for other in [TrainConfig(category="table"), TrainConfig(category="lamp"), TrainConfig(data=__file__),
+                  config.parse_args(["--category", "lamp"])[0],
+                  config.parse_args(["--inside-clamp-from-era", "0"])[0]]:
+        assert clamps(other) == [None] * 4
+    assert clamps(config.parse_args(["--category", "table", "--inside-clamp-from-era", "8",
+                                     "--inside-clamp", "0.2"])[0]) == [None, 0.2, 0.2, 0.2]
+
+
 def test_inside_clamp_changes_training_from_its_era_on_only(tmp_path, tiny_data):
     """The same run with and without the late inside clamp: era 1 bit-identical, era 2 not,
     and each era's history says which clamp it trained with."""
