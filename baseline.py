@@ -19,8 +19,9 @@ The one-owner ceiling (`owners`): the same learner, but every cell that two part
 kept by one of them only. That is what Eq. 2 asks of DAE-Net, whose O_sum = sum_i O_i is
 penalised above 1 where two branches are both on; the other part's occupancy then falls
 off from the cell before, and the owner also takes the points on the far side of the
-shared cell's centre. Which part owns the shared cells moves the score: a run that gives
-them to the right part scores closer to the first ceiling.
+shared cell's centre. Which part owns the shared cells moves the score: on the toy chairs
+the seat's owning them costs least (it is the largest part, so a few points more move its
+IoU least), and the legs' most.
 
 Fed by: a `ShapeSet` (`toy_data.py`, `paper_data.py`) with labelled surface points.
 Consumed by: `toy_data.py`'s summary, the README's tables, `evaluate.py`'s report.

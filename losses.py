@@ -117,9 +117,9 @@ def era_warmup_weight(step_in_era: int, era_length: int) -> float:
 def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
                offsets: torch.Tensor, existence: torch.Tensor, *, gamma: float,
                alpha: float = ALPHA, beta: float = BETA, outside_clamp: float | None = None,
-               inside_clamp: float | None = None, deform_weight: torch.Tensor | None = None, regulariser_scale: float = 1.0,
-               sum_weight: float = SUM_WEIGHT, affine_offset: torch.Tensor | None = None,
-               affine_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+               inside_clamp: float | None = None, deform_weight: torch.Tensor | None = None,
+               regulariser_scale: float = 1.0, sum_weight: float = SUM_WEIGHT,
+               affine_offset: torch.Tensor | None = None, affine_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     """Eq. 6 and its terms (as floats, for logging).
 
     `regulariser_scale` multiplies beta and gamma (1 = the paper; `era_warmup_weight` gives

@@ -322,8 +322,8 @@ class Trainer:
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0
             loss, terms = total_loss(
                 out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=gamma,
-                alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp,
-                inside_clamp=inside_clamp, deform_weight=out.template_occupancy if cfg.mask_offsets else None,
+                alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp, inside_clamp=inside_clamp,
+                deform_weight=out.template_occupancy if cfg.mask_offsets else None,
                 regulariser_scale=scale, sum_weight=cfg.sum_weight,
                 affine_offset=out.affine_offset, affine_weight=cfg.affine_weight)
             loss_value = loss.item()  # one sync per step, needed for the era's mean anyway
