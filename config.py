@@ -120,7 +120,8 @@ def from_era_on(start: int, era: int) -> bool:
 # table seed 0 fell into the pedestal-shelf minimum), so they keep the release's P_i.
 # And chairs train their last three eras with an inside clamp of 0.1 (not in the paper or
 # the release): continued from the same era-8 runs, 9 seeds in bfloat16, it lifted the
-# chair's mean by 0.006 (8 of the 9 seeds) and the main job's own draw by 0.016, as the
+# chair's mean by 0.006 (8 of the 9 seeds; over 3 more seeds trained to test it, 12 seeds
+# +0.004, 10 up) and the main job's own draw by 0.016, as the
 # seat took fewer of the cells it shares with the legs, back and arms (README, "What was
 # tried", session 29). On tables (3 seeds) it lowered the mean by 0.022, on lamps it moved
 # it by +0.001, so they keep the paper's squared error.
