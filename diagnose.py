@@ -57,7 +57,11 @@ absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's
 rule (Sec. 4.1 takes argmax_i O_i with O_i = P_i G_i), so no score in this project uses it;
 it measures how much of the loss the stray parts cause.
 
-    python diagnose.py --checkpoint RUN/checkpoint.pt [--depth 2]
+    python diagnose.py --checkpoint RUN/checkpoint.pt [--depth 2] [--side-of PART]
+
+`--side-of PART` splits the groups of 1 and 5 by the side of the shape that PART lies on
+(-x or +x): `toy_data.py` mirrors half of the desk and arc lamps, and a branch in another
+role on one side only is a part that `A_i` cannot carry to both.
 
 Fed by: a run folder (`evaluate.load_run`), `evaluate.label_parts`, `metrics.py`.
 Shape legend: S shapes, Q labelled points of one shape, N branches, K parts.
@@ -143,6 +147,25 @@ def structure_groups(structures: list, depth: int | None = None) -> list:
     for s, structure in enumerate(structures):
         groups["/".join(structure.split("/")[:depth])].append(s)
     return sorted(groups.items())
+
+
+def sided_structures(structures: list, points: list, truth: list, part: int, part_name: str,
+                     depth: int | None = None) -> list:
+    """Each structure id cut to its first `depth` fields, then split by the side of the shape
+    its part `part` lies on: "<id>/<part_name> at -x" or "at +x", by the sign of the part's
+    mean first coordinate minus the shape's (x, the points' first coordinate, is the axis
+    toy_data mirrors desk and arc lamps across), or "<id>/no <part_name>" on a shape that
+    lacks it. The sign means something only where the part sits to one side."""
+    sided = []
+    for structure, p, t in zip(structures, points, truth):
+        p, t = np.asarray(p), np.asarray(t)
+        cut = "/".join(structure.split("/")[:depth])
+        if not (t == part).any():
+            sided.append(f"{cut}/no {part_name}")
+            continue
+        offset = p[t == part, 0].mean() - p[:, 0].mean()
+        sided.append(f"{cut}/{part_name} at {'-' if offset < 0 else '+'}x")
+    return sided
 
 
 def by_structure(iou: np.ndarray, structures: list, depth: int | None = None) -> list:
@@ -255,10 +278,10 @@ def print_unclaimed(model, labels, test, train) -> None:
     print(line)
 
 
-def print_role_changes(labels, test, depth: int | None) -> None:
+def print_role_changes(labels, test, structures: list, depth: int | None) -> None:
     """Section 5 of the docstring, grouped as the by-structure lines are."""
     names = test.part_names
-    found = role_changes(labels.branch_of_point, test.surface_labels, test.structures,
+    found = role_changes(labels.branch_of_point, test.surface_labels, structures,
                          labels.mapping, len(names), depth)
     print(f"branches in another role (holding >= {ROLE_MIN_SHARE:.0%} of a group's points, "
           f"mostly of a part other than their label):" + ("" if found else " none"))
@@ -301,17 +324,25 @@ def print_template_tops(model, labels, test) -> None:
           f"{PAPER_EXISTENCE_THRESHOLD}): " + ("; ".join(parts) if parts else "no branch exists"))
 
 
-def print_diagnosis(model, test, depth: int | None, resolution: int, train=None) -> None:
+def print_diagnosis(model, test, depth: int | None, resolution: int, train=None,
+                    side_of: str | None = None) -> None:
+    """Every section of the docstring; with `side_of` (a part name) the structure groups of
+    sections 1 and 5 are split by the side that part lies on (`sided_structures`)."""
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
     iou = per_shape_part_iou(labels.predicted, truth, len(names))  # (S, K)
     print(f"test mIoU (the paper's rule): {iou.mean():.4f} on {len(test)} shapes")
     if test.structures is not None:
+        structures = test.structures
+        if side_of is not None:
+            structures = sided_structures(structures, test.surface_points, truth,
+                                          names.index(side_of), side_of, depth)
+            depth = None  # already cut
         print("by structure (shapes, mIoU, per part):")
-        for name, n, part_iou in by_structure(iou, test.structures, depth):
+        for name, n, part_iou in by_structure(iou, structures, depth):
             parts = ", ".join(f"{p} {v:.3f}" for p, v in zip(names, part_iou))
             print(f"  {name:28s} {n:4d}  {part_iou.mean():.3f}   {parts}")
-        print_role_changes(labels, test, depth)
+        print_role_changes(labels, test, structures, depth)
     for j in optional_parts(truth, len(names)):
         found = stray_points(labels.predicted, truth, labels.existence, labels.mapping, j)
         print(f"optional part {names[j]!r}: {found['shapes_with_strays']} of the "
@@ -340,15 +371,20 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=None, help="a BAE-Net HDF5 test file (default: the run's)")
     ap.add_argument("--depth", type=int, default=None,
                     help="group structure ids by their first DEPTH fields (default: all)")
+    ap.add_argument("--side-of", default=None, metavar="PART",
+                    help="split the structure groups by the side (-x or +x) this part lies on")
     args = ap.parse_args(argv)
     try:
         model, cfg, _, train, test = load_run(args.checkpoint, data=args.data)
         if test is None or test.surface_labels is None:
             raise ValueError("the run has no labelled test shapes to diagnose")
+        if args.side_of is not None and args.side_of not in test.part_names:
+            raise ValueError(f"--side-of {args.side_of}: not a part of these shapes "
+                             f"(they have {', '.join(test.part_names)})")
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"diagnose.py: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print_diagnosis(model, test, args.depth, cfg.sample_resolution, train)
+    print_diagnosis(model, test, args.depth, cfg.sample_resolution, train, args.side_of)
     return 0
 
 

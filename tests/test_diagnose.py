@@ -16,6 +16,20 @@ def test_by_structure_groups_by_the_id_prefix():
     assert [name for name, _, _ in diagnose.by_structure(iou, structures)] == structures
 
 
+def test_sided_structures_split_a_group_by_the_side_its_part_lies_on():
+    # parts 0 pole, 1 shade. Shape 0's shade lies at x = 0.6 and 0.8, its pole at 0: the
+    # shape's mean x is (0 + 0 + 0.6 + 0.8) / 4 = 0.35, so the shade is at +x. Shape 1 is
+    # shape 0 mirrored (-x). Shape 2 has no shade.
+    right = np.array([[0.0, 0, 0], [0.0, 0.5, 0], [0.6, 0.3, 0], [0.8, 0.3, 0]])
+    left = right * [-1, 1, 1]
+    points = [right, left, right[:2]]
+    truth = [np.array([0, 0, 1, 1]), np.array([0, 0, 1, 1]), np.array([0, 0])]
+    structures = ["lamp/arc/cone", "lamp/arc/drum", "lamp/floor/cone"]
+    sided = diagnose.sided_structures(structures, points, truth, 1, "shade", depth=2)
+    assert sided == ["lamp/arc/shade at +x", "lamp/arc/shade at -x", "lamp/floor/no shade"]
+    assert diagnose.sided_structures(structures, points, truth, 0, "pole")[0] == "lamp/arc/cone/pole at -x"
+
+
 def test_stray_points_are_counted_on_the_shapes_that_lack_the_part():
     # parts 0 seat, 1 arms; branches 0, 1 -> seat, branch 2 -> arms
     mapping = np.array([0, 0, 1])
@@ -81,6 +95,11 @@ def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, ca
     assert "not the paper's rule" in out and "confusion (rows: true part" in out
     assert "unclaimed points (every O_i <= 0.1)" in out and "training shapes" in out
     assert "branches in another role" in out and "A_i at its bound" in out
+    assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--side-of", "arms"]) == 0
+    out = capsys.readouterr().out
+    assert "/arms at " in out or "/no arms" in out
+    assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--side-of", "shade"]) == 2
+    assert "--side-of shade: not a part" in capsys.readouterr().err
     assert diagnose.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("diagnose.py:") and len(err.splitlines()) == 1
