@@ -57,11 +57,14 @@ absent (P_i < 0.5, the existence threshold of Sec. 4.3). That is NOT the paper's
 rule (Sec. 4.1 takes argmax_i O_i with O_i = P_i G_i), so no score in this project uses it;
 it measures how much of the loss the stray parts cause.
 
-    python diagnose.py --checkpoint RUN/checkpoint.pt [--depth 2] [--side-of PART]
+    python diagnose.py --checkpoint RUN/checkpoint.pt [--depth 2] [--side-of PART] [--carriers]
 
 `--side-of PART` splits the groups of 1 and 5 by the side of the shape that PART lies on
 (-x or +x): `toy_data.py` mirrors half of the desk and arc lamps, and a branch in another
-role on one side only is a part that `A_i` cannot carry to both.
+role on one side only is a part that `A_i` cannot carry to both. `--carriers` lists, per
+group and part, the branches that draw it: two runs that reconstruct alike can split the
+parts among their branches differently (one branch for every lamp shade, or one for the
+shades at the top and others for the arc lamps' shades at the side).
 
 Fed by: a run folder (`evaluate.load_run`), `evaluate.label_parts`, `metrics.py`.
 Shape legend: S shapes, Q labelled points of one shape, N branches, K parts.
@@ -85,6 +88,11 @@ from shapes import subset
 # a role: such points are strays or a boundary that bleeds (sections 2 and 3), not a branch
 # that means another part (`role_changes`).
 ROLE_MIN_SHARE = 0.01
+
+# `--carriers` lists, per structure group and part, the branches that carry at least this
+# share of the part's points there: enough to name every branch that draws a real piece of
+# the part (an arm of a lamp's pole is a few percent of it), few enough to leave out strays.
+CARRIER_MIN_SHARE = 0.05
 
 # max_i O_i(p) at or below this: no branch puts the point inside. 0.1 lies far below the 0.5
 # that decides inside, so the argmax there compares values that all say "empty".
@@ -195,6 +203,26 @@ def role_changes(branch_of_point: list, truth: list, structures: list, mapping: 
     return found
 
 
+def part_carriers(branch_of_point: list, truth: list, structures: list, n_branches: int,
+                  n_parts: int, depth: int | None = None,
+                  min_share: float = CARRIER_MIN_SHARE) -> list:
+    """Who draws what: per structure group and true part, the branches that carry at least
+    `min_share` of the part's points in the group, most first. Two runs with the same
+    reconstruction can split a part among their branches differently, and this is where
+    it shows. Returns [(structure, [(part, [(branch, points), ...]), ...])]."""
+    per_shape = branch_part_counts(branch_of_point, truth, n_branches, n_parts)  # (S, N, K)
+    found = []
+    for name, members in structure_groups(structures, depth):
+        counts = per_shape[members].sum(axis=0)  # (N, K)
+        parts = []
+        for k in np.flatnonzero(counts.sum(axis=0)):
+            order = np.argsort(-counts[:, k], kind="stable")
+            parts.append((int(k), [(int(i), int(counts[i, k])) for i in order
+                                   if counts[i, k] >= min_share * counts[:, k].sum()]))
+        found.append((name, parts))
+    return found
+
+
 def stray_points(predicted: list, truth: list, existence: np.ndarray, mapping: np.ndarray,
                  part: int) -> dict:
     """On the shapes whose ground truth lacks `part`: how many have points predicted as it,
@@ -290,6 +318,17 @@ def print_role_changes(labels, test, structures: list, depth: int | None) -> Non
               f"{names[carried]} {n_carried} of its {n_held} points")
 
 
+def print_carriers(labels, test, structures: list, depth: int | None) -> None:
+    """`--carriers`: `part_carriers`, one line per structure group."""
+    names = test.part_names
+    print(f"which branches carry each part (per group, the branches with >= "
+          f"{CARRIER_MIN_SHARE:.0%} of the part's points there):")
+    for name, parts in part_carriers(labels.branch_of_point, test.surface_labels, structures,
+                                     len(labels.mapping), len(names), depth):
+        print(f"  {name:28s} " + "; ".join(
+            f"{names[k]}: " + ", ".join(f"{i} ({n})" for i, n in carriers) for k, carriers in parts))
+
+
 def print_bound_shares(model, test) -> None:
     """Section 6 of the docstring: all branches together, then the branch with the most
     entries at the bound."""
@@ -325,9 +364,10 @@ def print_template_tops(model, labels, test) -> None:
 
 
 def print_diagnosis(model, test, depth: int | None, resolution: int, train=None,
-                    side_of: str | None = None) -> None:
+                    side_of: str | None = None, carriers: bool = False) -> None:
     """Every section of the docstring; with `side_of` (a part name) the structure groups of
-    sections 1 and 5 are split by the side that part lies on (`sided_structures`)."""
+    sections 1 and 5 are split by the side that part lies on (`sided_structures`), and with
+    `carriers` each group's branches per part follow section 5 (`part_carriers`)."""
     names, truth = test.part_names, test.surface_labels
     labels = label_parts(model, test)
     iou = per_shape_part_iou(labels.predicted, truth, len(names))  # (S, K)
@@ -343,6 +383,8 @@ def print_diagnosis(model, test, depth: int | None, resolution: int, train=None,
             parts = ", ".join(f"{p} {v:.3f}" for p, v in zip(names, part_iou))
             print(f"  {name:28s} {n:4d}  {part_iou.mean():.3f}   {parts}")
         print_role_changes(labels, test, structures, depth)
+        if carriers:
+            print_carriers(labels, test, structures, depth)
     for j in optional_parts(truth, len(names)):
         found = stray_points(labels.predicted, truth, labels.existence, labels.mapping, j)
         print(f"optional part {names[j]!r}: {found['shapes_with_strays']} of the "
@@ -373,6 +415,8 @@ def main(argv=None) -> int:
                     help="group structure ids by their first DEPTH fields (default: all)")
     ap.add_argument("--side-of", default=None, metavar="PART",
                     help="split the structure groups by the side (-x or +x) this part lies on")
+    ap.add_argument("--carriers", action="store_true",
+                    help="also list, per structure group and part, the branches that carry it")
     args = ap.parse_args(argv)
     try:
         model, cfg, _, train, test = load_run(args.checkpoint, data=args.data)
@@ -384,7 +428,8 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ValueError, ImportError) as e:
         print(f"diagnose.py: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    print_diagnosis(model, test, args.depth, cfg.sample_resolution, train, args.side_of)
+    print_diagnosis(model, test, args.depth, cfg.sample_resolution, train, args.side_of,
+                    args.carriers)
     return 0
 
 

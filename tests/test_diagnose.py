@@ -30,6 +30,21 @@ def test_sided_structures_split_a_group_by_the_side_its_part_lies_on():
     assert diagnose.sided_structures(structures, points, truth, 0, "pole")[0] == "lamp/arc/cone/pole at -x"
 
 
+def test_part_carriers_name_the_branches_that_draw_each_part_per_group():
+    # parts 0 pole, 1 shade. lamp/arc (shapes 1, 2): pole points go to branch 2 (3 + 2 = 5)
+    # and branch 0 (1); shade points to branch 1 (2 + 3 = 5). lamp/desk (shape 0): pole to
+    # branch 0 (2), shade to branch 1 (2).
+    structures = ["lamp/desk/cone", "lamp/arc/cone", "lamp/arc/drum"]
+    truth = [np.array([0, 0, 1, 1]), np.array([0, 0, 0, 0, 1, 1]), np.array([0, 0, 1, 1, 1])]
+    branch = [np.array([0, 0, 1, 1]), np.array([2, 2, 2, 0, 1, 1]), np.array([2, 2, 1, 1, 1])]
+    found = diagnose.part_carriers(branch, truth, structures, n_branches=3, n_parts=2, depth=2)
+    assert found == [("lamp/arc", [(0, [(2, 5), (0, 1)]), (1, [(1, 5)])]),
+                     ("lamp/desk", [(0, [(0, 2)]), (1, [(1, 2)])])]
+    # branch 0's 1 of the arc lamps' 6 pole points is below a share of 0.2: left out
+    found = diagnose.part_carriers(branch, truth, structures, 3, 2, depth=2, min_share=0.2)
+    assert found[0][1][0] == (0, [(2, 5)])
+
+
 def test_stray_points_are_counted_on_the_shapes_that_lack_the_part():
     # parts 0 seat, 1 arms; branches 0, 1 -> seat, branch 2 -> arms
     mapping = np.array([0, 0, 1])
@@ -95,9 +110,11 @@ def test_the_command_line_diagnoses_a_run_and_refuses_a_missing_one(tmp_path, ca
     assert "not the paper's rule" in out and "confusion (rows: true part" in out
     assert "unclaimed points (every O_i <= 0.1)" in out and "training shapes" in out
     assert "branches in another role" in out and "A_i at its bound" in out
-    assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--side-of", "arms"]) == 0
+    assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--side-of", "arms",
+                          "--carriers"]) == 0
     out = capsys.readouterr().out
     assert "/arms at " in out or "/no arms" in out
+    assert "which branches carry each part" in out and "seat: " in out
     assert diagnose.main(["--checkpoint", str(tmp_path / "checkpoint.pt"), "--side-of", "shade"]) == 2
     assert "--side-of shade: not a part" in capsys.readouterr().err
     assert diagnose.main(["--checkpoint", str(tmp_path / "none.pt")]) == 2
