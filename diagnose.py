@@ -183,6 +183,15 @@ def by_structure(iou: np.ndarray, structures: list, depth: int | None = None) ->
             for name, members in structure_groups(structures, depth)]
 
 
+def group_counts(branch_of_point: list, truth: list, structures: list, n_branches: int,
+                 n_parts: int, depth: int | None = None) -> list:
+    """Per structure group (`structure_groups`): its points counted by branch and true part,
+    c[i, j] = points of part j in branch i. Returns [(structure, (N, K) counts)]."""
+    per_shape = branch_part_counts(branch_of_point, truth, n_branches, n_parts)  # (S, N, K)
+    return [(name, per_shape[members].sum(axis=0))
+            for name, members in structure_groups(structures, depth)]
+
+
 def role_changes(branch_of_point: list, truth: list, structures: list, mapping: np.ndarray,
                  n_parts: int, depth: int | None = None, min_share: float = ROLE_MIN_SHARE) -> list:
     """The branches that, within a structure group, mostly carry a part other than the one
@@ -190,10 +199,8 @@ def role_changes(branch_of_point: list, truth: list, structures: list, mapping: 
     and another elsewhere. Only branches holding at least `min_share` of the group's points
     count. Returns [(structure, branch, labelled part, carried part, points of the carried
     part, points of the branch)], by structure then branch."""
-    per_shape = branch_part_counts(branch_of_point, truth, len(mapping), n_parts)  # (S, N, K)
     found = []
-    for name, members in structure_groups(structures, depth):
-        counts = per_shape[members].sum(axis=0)  # (N, K): branch x true part in the group
+    for name, counts in group_counts(branch_of_point, truth, structures, len(mapping), n_parts, depth):
         held = counts.sum(axis=1)  # (N,)
         for i in np.flatnonzero(held >= min_share * counts.sum()):
             carried = int(counts[i].argmax())
@@ -210,15 +217,13 @@ def part_carriers(branch_of_point: list, truth: list, structures: list, n_branch
     `min_share` of the part's points in the group, most first. Two runs with the same
     reconstruction can split a part among their branches differently, and this is where
     it shows. Returns [(structure, [(part, [(branch, points), ...]), ...])]."""
-    per_shape = branch_part_counts(branch_of_point, truth, n_branches, n_parts)  # (S, N, K)
     found = []
-    for name, members in structure_groups(structures, depth):
-        counts = per_shape[members].sum(axis=0)  # (N, K)
+    for name, counts in group_counts(branch_of_point, truth, structures, n_branches, n_parts, depth):
         parts = []
         for k in np.flatnonzero(counts.sum(axis=0)):
+            least = min_share * counts[:, k].sum()
             order = np.argsort(-counts[:, k], kind="stable")
-            parts.append((int(k), [(int(i), int(counts[i, k])) for i in order
-                                   if counts[i, k] >= min_share * counts[:, k].sum()]))
+            parts.append((int(k), [(int(i), int(counts[i, k])) for i in order if counts[i, k] >= least]))
         found.append((name, parts))
     return found
 
