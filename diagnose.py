@@ -148,12 +148,17 @@ def template_tops(model, shapes) -> np.ndarray:
     return np.where(np.isfinite(tops), tops, np.nan)
 
 
+def structure_prefix(structure: str, depth: int | None = None) -> str:
+    """A structure id cut to its first `depth` fields ("/"-separated; None = all of it)."""
+    return "/".join(structure.split("/")[:depth])
+
+
 def structure_groups(structures: list, depth: int | None = None) -> list:
     """The shapes of each structure id cut to its first `depth` fields ("/"-separated;
     None = all of it): [(structure, [shape indices])], sorted by structure."""
     groups = defaultdict(list)
     for s, structure in enumerate(structures):
-        groups["/".join(structure.split("/")[:depth])].append(s)
+        groups[structure_prefix(structure, depth)].append(s)
     return sorted(groups.items())
 
 
@@ -167,7 +172,7 @@ def sided_structures(structures: list, points: list, truth: list, part: int, par
     sided = []
     for structure, p, t in zip(structures, points, truth):
         p, t = np.asarray(p), np.asarray(t)
-        cut = "/".join(structure.split("/")[:depth])
+        cut = structure_prefix(structure, depth)
         if not (t == part).any():
             sided.append(f"{cut}/no {part_name}")
             continue
