@@ -11,6 +11,9 @@ Extra options after `--` go to every trainer run unchanged, e.g. `-- --minutes 5
 folder that already holds `metrics.json` is read, not trained again, so an interrupted
 sweep continues where it stopped. `ablation.py` runs its variants through `run_all` too,
 each job tagged with its variant and carrying the options that make it that variant.
+
+With several seeds it also says which run a user without part labels would keep (the one
+that reconstructs its training shapes best, `label_free_pick`) and what that run scores.
 """
 from __future__ import annotations
 
@@ -104,6 +107,9 @@ def read_one(job: Job, out_root: str) -> dict:
             "miou_post": post, "protocol": metrics["protocol"],
             "minutes": history[-1].get("elapsed_s", 0.0) / 60, "steps": history[-1]["step"],
             "eras": len(history), "alive": history[-1].get("alive"), "folder": out,
+            # the training reconstruction IoU of the kept weights, the score keep-or-revert
+            # judges (trainer.judge_era); needs no part label (label_free_pick)
+            "recon_iou": history[-1].get("kept_iou"),
             # the kept weights' test mIoU after every era (trainer.py's track_test_miou): the
             # score a run with fewer eras would have ended with
             "miou_by_era": [r.get("test_miou") for r in history]}
@@ -187,6 +193,55 @@ def table_at_eras(runs: list[dict], eras: list[int]) -> str:
     return "\n".join(lines)
 
 
+# Not in the paper: keep-or-revert (Section 3.3) chooses between eras of one run by how well
+# they reconstruct the training shapes, without part labels. Applied across the seeds of a
+# category, the same score chooses the run a user without labels would keep; this table says
+# how that choice scores next to the mean and the best seed (README, "Choosing a run
+# without labels").
+def label_free_pick(runs: list[dict]) -> dict[str, dict]:
+    """Per category with more than one run: the run whose kept era reconstructs its training
+    shapes best (`recon_iou`; the lowest seed on a tie). Categories with a run that does not
+    record it are left out."""
+    picks = {}
+    for cat in dict.fromkeys(r["category"] for r in runs):
+        rows = [r for r in runs if r["category"] == cat]
+        if len(rows) > 1 and all(r.get("recon_iou") is not None for r in rows):
+            picks[cat] = max(sorted(rows, key=lambda r: r["seed"]), key=lambda r: r["recon_iou"])
+    return picks
+
+
+def ranks(values: list[float]) -> list[int]:
+    """Each value's place in ascending order, 0 for the smallest (ties in list order)."""
+    order = sorted(range(len(values)), key=values.__getitem__)
+    places = [0] * len(values)
+    for place, k in enumerate(order):
+        places[k] = place
+    return places
+
+
+def rank_correlation(x: list[float], y: list[float]) -> float:
+    """Spearman's rho: the correlation of the ranks of x and of y, 1 when y rises with x in
+    every pair (scores have many digits, so ties are not expected)."""
+    return statistics.correlation(ranks(x), ranks(y))
+
+
+def pick_table(runs: list[dict]) -> str:
+    """The label-free pick of each category (label_free_pick) against its seeds' mean and
+    best, and how well the reconstruction ranks the seeds' test mIoU."""
+    lines = ["| category | kept without labels (best training reconstruction) | its reconstruction "
+             "IoU | its test mIoU | mean over seeds | best seed | rank correlation of "
+             "reconstruction and test mIoU |", "|---|---|---|---|---|---|---|"]
+    for cat, pick in label_free_pick(runs).items():
+        rows = [r for r in runs if r["category"] == cat]
+        m = [r["miou"] for r in rows]
+        best = max(rows, key=lambda r: r["miou"])
+        rho = rank_correlation([r["recon_iou"] for r in rows], m) if len(rows) > 2 else float("nan")
+        lines.append(f"| {cat} | seed {pick['seed']} | {pick['recon_iou']:.3f} | {pick['miou']:.3f} "
+                     f"| {statistics.mean(m):.3f} | seed {best['seed']}, {best['miou']:.3f} "
+                     f"| {rho:+.2f} over {len(rows)} seeds |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -215,6 +270,8 @@ def main(argv=None) -> int:
     if args.at_eras:
         print(f"\ntest mIoU after era K (the kept weights then; per seed in brackets)\n"
               f"{table_at_eras(runs, args.at_eras)}")
+    if label_free_pick(runs):
+        print(f"\none run per category chosen without labels (label_free_pick)\n{pick_table(runs)}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"runs": runs, "baselines": baselines, "extra_args": extra}, f, indent=1)

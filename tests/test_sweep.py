@@ -87,3 +87,28 @@ def test_the_baseline_is_scored_on_the_runs_own_shapes_and_branch_count():
 def test_the_heading_counts_seeds_in_good_english():
     assert sweep.heading("held-out", 1) == "held-out test shapes; 1 seed per category"
     assert sweep.heading("transductive", 3) == "transductive test shapes; 3 seeds per category"
+
+
+def test_the_run_kept_without_labels_is_the_one_that_reconstructs_best(tmp_path):
+    # lamp seeds 0-2: reconstruction 0.93, 0.95, 0.95 (a tie: the lower seed), mIoU 0.79, 0.89, 0.91
+    for seed, (miou, recon) in enumerate([(0.79, 0.93), (0.89, 0.95), (0.91, 0.95)]):
+        fake_run(tmp_path, "lamp", seed, miou, miou)
+        (tmp_path / f"lamp-{seed}" / "history.json").write_text(json.dumps(
+            [{"step": 10, "elapsed_s": 60.0, "kept_iou": recon - 0.1},
+             {"step": 20, "elapsed_s": 60.0, "kept_iou": recon}]))  # the last era's kept IoU
+    fake_run(tmp_path, "chair", 0, 0.8, 0.8)  # one seed: nothing to choose between
+    fake_run(tmp_path, "chair", 1, 0.9, 0.9)  # ... and two without a kept IoU: left out
+    runs = sweep.run_all([("lamp", 0), ("lamp", 1), ("lamp", 2), ("chair", 0), ("chair", 1)],
+                         str(tmp_path), [], parallel=1)
+    picks = sweep.label_free_pick(runs)
+    assert list(picks) == ["lamp"] and picks["lamp"]["seed"] == 1
+    # mean of 0.79, 0.89, 0.91 = 0.863
+    # ranks of the reconstruction (0, 1, 2: the tie in seed order) and of the mIoU (0, 1, 2): rho 1
+    assert ("| lamp | seed 1 | 0.950 | 0.890 | 0.863 | seed 2, 0.910 | +1.00 over 3 seeds |"
+            in sweep.pick_table(runs))
+    assert sweep.label_free_pick(runs[:1]) == {}
+
+
+def test_the_rank_correlation_is_spearmans():
+    assert sweep.rank_correlation([0.1, 0.2, 0.3], [5.0, 7.0, 6.0]) == pytest.approx(0.5)
+    assert sweep.rank_correlation([0.3, 0.2, 0.1, 0.0], [1.0, 2.0, 3.0, 4.0]) == pytest.approx(-1.0)
