@@ -177,16 +177,24 @@ def table(runs: list[dict], baselines: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
+def by_category(runs: list[dict]) -> dict[str, list[dict]]:
+    """The runs of each category, categories in the order they first appear."""
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        groups.setdefault(r["category"], []).append(r)
+    return groups
+
+
 def table_at_eras(runs: list[dict], eras: list[int]) -> str:
     """Mean ± sd over seeds of the test mIoU after each of `eras`, per category (read from
     the runs' history, so one long sweep also answers "and with K eras?")."""
     lines = ["| category | " + " | ".join(f"after era {k}" for k in eras) + " |",
              "|---|" + "---|" * len(eras)]
-    for cat in dict.fromkeys(r["category"] for r in runs):
+    for cat, rows in by_category(runs).items():
         cells = []
         for k in eras:
-            m = [r["miou_by_era"][k - 1] for r in runs if r["category"] == cat
-                 and len(r["miou_by_era"]) >= k and r["miou_by_era"][k - 1] is not None]
+            m = [r["miou_by_era"][k - 1] for r in rows
+                 if len(r["miou_by_era"]) >= k and r["miou_by_era"][k - 1] is not None]
             cells.append(f"{mean_and_spread(m)} ({', '.join(f'{v:.3f}' for v in m)})"
                          if m else "-")
         lines.append(f"| {cat} | " + " | ".join(cells) + " |")
@@ -203,8 +211,7 @@ def label_free_pick(runs: list[dict]) -> dict[str, dict]:
     shapes best (`recon_iou`; the lowest seed on a tie). Categories with a run that does not
     record it are left out."""
     picks = {}
-    for cat in dict.fromkeys(r["category"] for r in runs):
-        rows = [r for r in runs if r["category"] == cat]
+    for cat, rows in by_category(runs).items():
         if len(rows) > 1 and all(r.get("recon_iou") is not None for r in rows):
             picks[cat] = max(sorted(rows, key=lambda r: r["seed"]), key=lambda r: r["recon_iou"])
     return picks
@@ -231,14 +238,15 @@ def pick_table(runs: list[dict]) -> str:
     lines = ["| category | kept without labels (best training reconstruction) | its reconstruction "
              "IoU | its test mIoU | mean over seeds | best seed | rank correlation of "
              "reconstruction and test mIoU |", "|---|---|---|---|---|---|---|"]
+    groups = by_category(runs)
     for cat, pick in label_free_pick(runs).items():
-        rows = [r for r in runs if r["category"] == cat]
+        rows = groups[cat]
         m = [r["miou"] for r in rows]
         best = max(rows, key=lambda r: r["miou"])
-        rho = rank_correlation([r["recon_iou"] for r in rows], m) if len(rows) > 2 else float("nan")
+        rho = (f"{rank_correlation([r['recon_iou'] for r in rows], m):+.2f} over {len(rows)} seeds"
+               if len(rows) > 2 else "-")  # two seeds rank only one pair
         lines.append(f"| {cat} | seed {pick['seed']} | {pick['recon_iou']:.3f} | {pick['miou']:.3f} "
-                     f"| {statistics.mean(m):.3f} | seed {best['seed']}, {best['miou']:.3f} "
-                     f"| {rho:+.2f} over {len(rows)} seeds |")
+                     f"| {statistics.mean(m):.3f} | seed {best['seed']}, {best['miou']:.3f} | {rho} |")
     return "\n".join(lines)
 
 

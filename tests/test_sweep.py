@@ -107,6 +107,8 @@ def test_the_run_kept_without_labels_is_the_one_that_reconstructs_best(tmp_path)
     assert ("| lamp | seed 1 | 0.950 | 0.890 | 0.863 | seed 2, 0.910 | +1.00 over 3 seeds |"
             in sweep.pick_table(runs))
     assert sweep.label_free_pick(runs[:1]) == {}
+    # two seeds: a pick, but no rank correlation (one pair)
+    assert "| lamp | seed 1 | 0.950 | 0.890 | 0.840 | seed 1, 0.890 | - |" in sweep.pick_table(runs[:2])
 
 
 def test_the_rank_correlation_is_spearmans():
