@@ -163,11 +163,20 @@ def mean_and_spread(values: list[float]) -> str:
     return f"{statistics.mean(values):.3f} ± {spread(values):.3f}"
 
 
+def by_category(runs: list[dict]) -> dict[str, list[dict]]:
+    """The runs of each category, categories in the order they first appear."""
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        groups.setdefault(r["category"], []).append(r)
+    return groups
+
+
 def table(runs: list[dict], baselines: dict[str, float]) -> str:
     lines = ["| category | test mIoU, mean ± sd | per seed | with the release's post-processing "
              "| spatial baseline | minutes per run |", "|---|---|---|---|---|---|"]
+    groups = by_category(runs)
     for cat, base in baselines.items():
-        rows = [r for r in runs if r["category"] == cat]
+        rows = groups.get(cat, [])
         m = [r["miou"] for r in rows]
         post = [r["miou_post"] for r in rows if r["miou_post"] is not None]
         minutes = statistics.mean(r["minutes"] for r in rows)
@@ -175,14 +184,6 @@ def table(runs: list[dict], baselines: dict[str, float]) -> str:
         lines.append(f"| {cat} | {mean_and_spread(m)} | "
                      f"{', '.join(f'{v:.3f}' for v in m)} | {post_text} | {base:.3f} | {minutes:.1f} |")
     return "\n".join(lines)
-
-
-def by_category(runs: list[dict]) -> dict[str, list[dict]]:
-    """The runs of each category, categories in the order they first appear."""
-    groups: dict[str, list[dict]] = {}
-    for r in runs:
-        groups.setdefault(r["category"], []).append(r)
-    return groups
 
 
 def table_at_eras(runs: list[dict], eras: list[int]) -> str:
