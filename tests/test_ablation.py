@@ -36,6 +36,10 @@ def changed(code: EncoderOutput, what: str, seed=2) -> EncoderOutput:
 # --- The model side: B has no A_i and a G_i conditioned on Z_i; T shares its templates ------
 
 def test_base_model_ignores_A_i_and_conditions_G_i_on_Z_i():
+    # Seeded: the templates start almost empty (G_i ~ 1e-4 at these points), so with some
+    # draws of the unseeded init and points another Z_i moved G_i by less than the 1e-4
+    # below (7 of 300 seeds); under seed 0 it moves G_i by 6.9e-4.
+    torch.manual_seed(0)
     base, tae = Branches(N, H, affine=False, template_latent=True), Branches(N, H)
     perturb_(base), perturb_(tae)
     points, code = torch.rand(2, 9, 3) - 0.5, random_code(2)
