@@ -288,25 +288,53 @@ class Trainer:
         return tensors, resolution
 
     def run_era(self) -> dict:
-        cfg, model = self.cfg, self.model
+        """One era of Section 3.3: its start (ages, revives), M steps of Eq. 6, its end (keep
+        or revert). Returns the era's record, also appended to `history`."""
+        cfg = self.cfg
         t0 = time.time()
         tensors, resolution = self.era_tensors()  # before any revive: it may score the kept weights
-        # Era start: every branch ages by one; revive the dead ones and the oldest (a grace
-        # era revives nothing: it goes on with the era it was granted to).
+        revived, dead = self.start_era()
+        losses = self.train_steps(tensors, resolution)
+        iou, rate, decision = self.end_era(tensors)
+        record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
+                  "kept_iou": self.kept_iou, "decision": decision,
+                  "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
+                  "gamma": cfg.era_gamma(self.era),
+                  "existence_temperature": cfg.era_existence_temperature(self.era),
+                  "template_temperature": cfg.era_template_temperature(self.era),
+                  "inside_clamp": cfg.era_inside_clamp(self.era),
+                  "revived": revived, "dead": dead, "ages": list(self.ages),
+                  "existence_rate": [round(r, 4) for r in rate.tolist()],
+                  "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
+                  "seconds": time.time() - t0}
+        self.history.append(record)
+        self.era += 1
+        self.rescored_kept_iou = None
+        return record
+
+    def start_era(self) -> tuple[list[int], list[int]]:
+        """Era start: every branch ages by one; the dead ones and the oldest are revived (all of
+        them in the first era; a grace era revives nothing: it goes on with the era it was
+        granted to). Returns (revived, dead)."""
+        cfg, model = self.cfg, self.model
         self.ages = [a + 1 for a in self.ages]
         revived, dead = [], []  # without R the first era simply starts from the initial weights
         if cfg.revive and not self.on_grace:
             revived, dead = branches_to_revive(self.ages, self.existence_rate, self.era == 0,
                                                cfg.dead_threshold)
         # Every T_i of P_i: 1, or lower in the late eras (revive(i) below sets its branch's back
-        # to 1; a revert restores the kept era's).
-        temperature = cfg.era_existence_temperature(self.era)
-        model.encoder.existence_temperature.fill_(temperature)
-        template_temperature = cfg.era_template_temperature(self.era)  # T_G of every G_i
-        model.branches.template_temperature.fill_(template_temperature)
+        # to 1; a revert restores the kept era's). T_G of every G_i likewise.
+        model.encoder.existence_temperature.fill_(cfg.era_existence_temperature(self.era))
+        model.branches.template_temperature.fill_(cfg.era_template_temperature(self.era))
         for i in revived:
             model.revive(i)
             self.ages[i] = 0
+        return revived, dead
+
+    def train_steps(self, tensors: tuple, resolution: int) -> dict[str, float]:
+        """The era's M steps: Adam on Eq. 6 over random mini-batches. Returns the era's mean of
+        the loss and of each of its terms."""
+        cfg, model = self.cfg, self.model
         optimizer = new_optimizer(model, cfg.lr)  # a fresh Adam per era (release)
         gamma = cfg.era_gamma(self.era)  # cfg.gamma, or cfg.late_gamma in the late eras
         inside_clamp = cfg.era_inside_clamp(self.era)  # None (the paper), or c in the late eras
@@ -342,7 +370,6 @@ class Trainer:
                 sums[name] = sums.get(name, 0.0) + value
             if cfg.log_every and self.step % cfg.log_every == 0:
                 print(f"  step {self.step}: loss {loss_value:.5f}", flush=True)
-        losses = {name: value / cfg.iters_per_era for name, value in sums.items()}
         if average is not None:  # the era ends on its average weights (weight_average)
             average.load_into_model()
         broken = [name for name, v in model.state_dict().items() if not torch.isfinite(v).all()]
@@ -351,7 +378,12 @@ class Trainer:
                      else "after its last step the weights")
             raise FloatingPointError(f"era {self.era + 1}: {which} {broken[:3]} are not finite; "
                                      f"{self._kept_note()}")
-        # Era end: score the reconstruction, keep or revert.
+        return {name: value / cfg.iters_per_era for name, value in sums.items()}
+
+    def end_era(self, tensors: tuple) -> tuple[float, torch.Tensor, str]:
+        """Era end: score the reconstruction, then keep the weights or restore the last kept
+        era's (or grant a grace era). Returns (IoU, existence rate per branch, decision)."""
+        cfg, model = self.cfg, self.model
         iou, rate = measure(model, *tensors, cfg.iou_points_per_shape)
         may_grant = (cfg.revive_grace and not self.on_grace and self.era + 1 < cfg.eras  # not the last,
                      and cfg.is_fine_era(self.era + 1) == cfg.is_fine_era(self.era))  # nor to a new grid
@@ -362,19 +394,7 @@ class Trainer:
         elif decision == "revert":  # load the weights of the last kept era (ages are not rolled
             model.load_state_dict(self.kept_state)  # back, as the release), undoing a grace era too
         # "grace": these weights train on in the next era, which is judged instead
-        record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
-                  "kept_iou": self.kept_iou, "decision": decision,
-                  "sample_resolution": resolution, "rescored_kept_iou": self.rescored_kept_iou,
-                  "gamma": gamma, "existence_temperature": temperature,
-                  "template_temperature": template_temperature, "inside_clamp": inside_clamp,
-                  "revived": revived, "dead": dead, "ages": list(self.ages),
-                  "existence_rate": [round(r, 4) for r in rate.tolist()],
-                  "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
-                  "seconds": time.time() - t0}
-        self.history.append(record)
-        self.era += 1
-        self.rescored_kept_iou = None
-        return record
+        return iou, rate, decision
 
     def _kept_note(self) -> str:
         saved = f"of era {self.era} is left as it was" if self.era else "was not written (no era finished)"
@@ -421,25 +441,30 @@ class Trainer:
             write_json(self.history, os.path.join(self.dir, "history.json"))
             elapsed = time.time() - start
             left = (cfg.eras - self.era) * elapsed / (self.era - first_era)
-            L = r["losses"]
-            print(f"era {r['era'] + 1}/{cfg.eras} step {r['step']} | loss {L['loss']:.4f} "
-                  f"sum {L['recon_sum']:.4f} max {L['recon_max']:.4f} deform {L['deform']:.5f} "
-                  f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']}"
-                  + (f" ({r['sample_resolution']}^3 points)" if cfg.fine_from_era else "")
-                  + (f" (gamma {r['gamma']})" if cfg.late_gamma_from_era else "")
-                  + (f" (T {r['existence_temperature']:g})" if cfg.existence_temperature_from_era else "")
-                  + (f" (T_G {r['template_temperature']:g})" if cfg.template_temperature_from_era else "")
-                  + (f" (inside clamp {r['inside_clamp'] or 'off'})" if cfg.inside_clamp_from_era else "")
-                  + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
-                  + f" | alive "
-                  f"{r['alive']}/{cfg.branches} revived {r['revived']} | {elapsed / 60:.1f} min, "
-                  f"~{left / 60:.1f} min left", flush=True)
+            print(era_line(r, cfg, protocol, elapsed, left), flush=True)
             if self.stop_requested:  # Ctrl-C during the era's measure or save: it is whole, stop
                 raise Interrupted(f"stopped by Ctrl-C after era {self.era}")
         if self.on_grace:  # the budget ended the run before the grace era: score the kept era
             self.model.load_state_dict(self.kept_state)  # (the checkpoint can still go on with it)
             print(f"era {self.era}'s grace era did not run: the scores are of the last kept era",
                   flush=True)
+
+
+def era_line(r: dict, cfg: TrainConfig, protocol: str, elapsed: float, left: float) -> str:
+    """The progress line of era record `r`: losses, IoU and decision, the late eras' settings
+    when the run has any, the test mIoU when tracked, alive and revived branches, and time."""
+    L = r["losses"]
+    return (f"era {r['era'] + 1}/{cfg.eras} step {r['step']} | loss {L['loss']:.4f} "
+            f"sum {L['recon_sum']:.4f} max {L['recon_max']:.4f} deform {L['deform']:.5f} "
+            f"sparse {L['sparse']:.3f} | IoU {r['iou']:.3f} {r['decision']}"
+            + (f" ({r['sample_resolution']}^3 points)" if cfg.fine_from_era else "")
+            + (f" (gamma {r['gamma']})" if cfg.late_gamma_from_era else "")
+            + (f" (T {r['existence_temperature']:g})" if cfg.existence_temperature_from_era else "")
+            + (f" (T_G {r['template_temperature']:g})" if cfg.template_temperature_from_era else "")
+            + (f" (inside clamp {r['inside_clamp'] or 'off'})" if cfg.inside_clamp_from_era else "")
+            + (f" | test mIoU {r['test_miou']:.3f} ({protocol})" if "test_miou" in r else "")
+            + f" | alive {r['alive']}/{cfg.branches} revived {r['revived']} | "
+            f"{elapsed / 60:.1f} min, ~{left / 60:.1f} min left")
 
 
 @contextlib.contextmanager
