@@ -201,6 +201,26 @@ def test_measure_does_not_depend_on_how_many_shapes_a_batch_holds(tiny_data):
         assert torch.allclose(rate, reference[1], atol=1e-6)
 
 
+def test_the_progress_line_says_what_the_era_did_and_how_long_is_left():
+    """One line per era: era, step, the losses, the IoU and decision, alive and revived
+    branches, the time so far and the estimate left; a late-era setting only when it is on."""
+    r = {"era": 2, "step": 3000, "iou": 0.8304, "decision": "revert", "alive": 11,
+         "revived": [1, 8], "gamma": 0.02, "existence_temperature": 0.25,
+         "template_temperature": 1.0, "inside_clamp": None, "sample_resolution": 16,
+         "losses": {"loss": 0.04201, "recon_sum": 0.03471, "recon_max": 0.06312,
+                    "deform": 0.000091, "sparse": -0.1784}}
+    plain = TrainConfig(eras=11, branches=12, late_gamma_from_era=0,
+                        existence_temperature_from_era=0, inside_clamp_from_era=0)
+    line = trainer.era_line(r, plain, "held-out", elapsed=120.0, left=318.0)
+    assert line == ("era 3/11 step 3000 | loss 0.0420 sum 0.0347 max 0.0631 deform 0.00009 "
+                    "sparse -0.178 | IoU 0.830 revert | alive 11/12 revived [1, 8] | "
+                    "2.0 min, ~5.3 min left")
+    late = TrainConfig(eras=11, branches=12)  # the chair's own late eras, as the main job prints
+    line = trainer.era_line({**r, "test_miou": 0.63}, late, "held-out", 120.0, 318.0)
+    assert "revert (gamma 0.02) (T 0.25) (inside clamp off) | test mIoU 0.630 (held-out) |" in line
+    assert "T_G" not in line and "^3 points" not in line
+
+
 def test_era_start_ages_and_revives(tmp_path, tiny_data):
     t = tiny_trainer(tmp_path, tiny_data)
     t.run_era()
