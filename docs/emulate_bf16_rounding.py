@@ -32,7 +32,7 @@ ROUNDING_ON = [False]  # True only inside a training step's forward pass
 
 def to_bf16_precision(t):
     """Round a float32 tensor to bfloat16 precision, keeping float32 storage."""
-    return t if t is None else t.to(torch.bfloat16).to(torch.float32)
+    return t.to(torch.bfloat16).to(torch.float32)
 
 
 _plain_layer = branches.layer
