@@ -11,6 +11,10 @@ era-end IoU and every score stay in float32, as in a `--bf16` run.
 Why: on a CPU without native bfloat16 (no AVX512-BF16 or AMX) PyTorch's own autocast is
 emulated and about 17 times slower than float32 steps; this costs about a third more.
 
+How far it stands in for native bfloat16: not all the way. On table seeds 0-3 its runs of the
+defaults score as float32 runs do (0.795 against 0.785), not as a Xeon's native bfloat16 runs
+(0.834; README, Results, "Half the batch under bfloat16's rounding emulated", session 37).
+
 Usage, from the repository's root, with any of trainer.py's options:
     python docs/emulate_bf16_rounding.py --category lamp --seed 0 --threads 1 --minutes none --no-figures --out runs/i/lamp-0
 """
