@@ -62,7 +62,8 @@ TEMPLATE_LATENT_INIT = 0.0
 # trained plainly, the tops settle at 0.75-0.97, different per branch, and where two parts
 # meet the loss prefers the template with the higher top (the seat's, 0.97 against the
 # legs' 0.90 in a chair run), which then takes the junction's cells. Off by default: lifting
-# the tops in eras 9-11 did not raise the chair's mean (README, "What was tried", session 28).
+# the tops in eras 9-11 did not raise the chair's mean (EXPERIMENTS.md, "What was tried",
+# session 28).
 RELEASE_TEMPLATE_TEMPERATURE = 1.0
 
 

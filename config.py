@@ -66,8 +66,8 @@ def cpu_has_native_bf16(cpuinfo: str = "/proc/cpuinfo") -> bool:
 # 1 to 13 MB each, so each step got them as fresh pages, and touching a fresh 4 KB page
 # faults: about 12,000 minor page faults per bfloat16 toy step (`python bench.py` counts
 # them). With the threshold fixed at its maximum and the trim far above a step's needs, freed
-# blocks stay in the process and the next step reuses them (README, "Speed and memory": a
-# step 11% faster here). The peak memory grows little (the quick start's 1,084 MB against
+# blocks stay in the process and the next step reuses them (EXPERIMENTS.md, "Speed and memory":
+# a step 11% faster here). The peak memory grows little (the quick start's 1,084 MB against
 # 1,008 before); blocks above 32 MB (the paper-sized step's) still come from the kernel.
 MALLOC_MMAP_THRESHOLD = 32 * 2**20  # bytes; glibc's largest (HEAP_MAX_SIZE / 2 on 64-bit)
 MALLOC_TRIM_THRESHOLD = 2**30  # bytes of free heap top kept before any is returned
@@ -108,21 +108,22 @@ def from_era_on(start: int, era: int) -> bool:
 # the default gamma from era 9 on (the paper's largest gamma, 0.02), which pushes down the
 # existence of the arms on armless chairs once the parts have formed. Continued from the
 # same era-8 runs, 3 seeds in bfloat16 and 3 in float32, it lifted the chair's mean by
-# 0.016 and 0.028 (5 of the 6 seeds; README, "What was tried", sessions 14 and 15; the
-# main job's own draw, seed 0 on 2 threads, fell by 0.012: Quick start). On
+# 0.016 and 0.028 (5 of the 6 seeds; EXPERIMENTS.md, "What was tried", sessions 14 and 15;
+# the main job's own draw, seed 0 on 2 threads, fell by 0.012: Quick start). On
 # tables and lamps a late gamma of 0.01 lowered the means (-0.007, -0.016; session 13), so
 # they keep one gamma throughout. Chairs also label and train their last three eras with
 # sharper existence scores (existence temperature 0.25 from era 9 on, not in the paper):
 # continued from the same era-8 runs, 6 seeds in bfloat16, it lifted the chair's mean by
 # 0.005 and cut its spread from 0.011 to 0.004 (3 seeds up by 0.007-0.025, 3 down by
-# 0.004-0.008), and the main job's own draw by 0.025 (README, "What was tried", session 27).
+# 0.004-0.008), and the main job's own draw by 0.025 (EXPERIMENTS.md, "What was tried",
+# session 27).
 # On tables and lamps (3 seeds each, the same way) it lowered the means (-0.021, -0.003;
 # table seed 0 fell into the pedestal-shelf minimum), so they keep the release's P_i.
 # And chairs train their last three eras with an inside clamp of 0.1 (not in the paper or
 # the release): continued from the same era-8 runs, 9 seeds in bfloat16, it lifted the
 # chair's mean by 0.006 (8 of the 9 seeds; over 3 more seeds trained to test it, 12 seeds
 # +0.004, 10 up) and the main job's own draw by 0.016, as the
-# seat took fewer of the cells it shares with the legs, back and arms (README, "What was
+# seat took fewer of the cells it shares with the legs, back and arms (EXPERIMENTS.md, "What was
 # tried", session 29). On tables (3 seeds) it lowered the mean by 0.022, on lamps it moved
 # it by +0.001, so they keep the paper's squared error.
 LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
@@ -149,12 +150,13 @@ class TrainConfig:
     test_data: str = ""  # with `data`: the HDF5 test file, labelled points in points/ beside it
     data_seed: int = 0  # seed of the toy shapes (fixed, so runs with other `seed`s see the same data)
     # training shapes; paper: the whole category (55 to 5,263 shapes). 1,024 rather than 256:
-    # with --mask-offsets it lifted the 9-run mean of every category but lamp (README,
-    # "Results"); a larger set only costs data time (about 12 s) and the era-end measure.
+    # with --mask-offsets it lifted the 9-run mean of every category but lamp (EXPERIMENTS.md,
+    # "Results in detail"); a larger set only costs data time (about 12 s) and the era-end measure.
     n_train: int = 1024
     n_test: int = 100  # held-out shapes that carry part labels, for the test mIoU
     # encoder input R; paper: 64. 16 trains best per CPU minute (FINDINGS.md); 32, with the
-    # query points still on the 16^3 grid, trained chairs worse (README, "What was tried")
+    # query points still on the 16^3 grid, trained chairs worse (EXPERIMENTS.md, "What was
+    # tried")
     voxel_resolution: int = 16
     sample_resolution: int = 16  # grid the query points come from; paper release: 32 or 64
     points_per_shape: int = 512  # query points per shape per step; paper release: 2,048 at 32^3
@@ -165,14 +167,14 @@ class TrainConfig:
     # are drawn on the fine one, whose resolution ceiling is higher (chair 0.961 at 32^3
     # against 0.928 at 16^3, baseline.resolution_ceiling). The kept era's IoU is measured
     # again on the fine points before the first fine era, so keep-or-revert compares like
-    # with like (Trainer.era_tensors). From era 9 on, it trained chairs worse (README, "What
-    # was tried": the parts thinned and the arms went to the seat), so it is off.
+    # with like (Trainer.era_tensors). From era 9 on, it trained chairs worse (EXPERIMENTS.md,
+    # "What was tried": the parts thinned and the arms went to the seat), so it is off.
     fine_from_era: int = 0
     fine_resolution: int = 32  # the grid of the fine eras; BAE-Net's files hold 16, 32 and 64
     # How a toy cell of V and of the query grid is filled (toy_data.CELL_RULES): "max" = any
     # of its 64^3 sub-cells is inside (max-pooled, like the paper's data; parts grow by up
     # to a cell), "centre" = its centre is inside (no growth; it trained chairs worse,
-    # README "What was tried"), "fraction" = V and the query cells as "max", each V[p] the
+    # EXPERIMENTS.md, "What was tried"), "fraction" = V and the query cells as "max", each V[p] the
     # share of its cell inside (a soft target; not the paper's binary data), "grown" = "max"
     # with every 64^3 sub-cell beside an inside one inside too, so every labelled surface
     # point lies in an inside cell (toy_data.make_toy_set).
@@ -182,19 +184,21 @@ class TrainConfig:
     # in it), instead of always the cell centre. The labelled surface points that are scored
     # lie between cell centres, where a network fitted only at the centres is unconstrained
     # (diagnose.py's unclaimed points). On, it cut those points on the test chairs (3.0%
-    # against 4.0%) and trained chairs worse (README, "What was tried"), so it is off. The
+    # against 4.0%) and trained chairs worse (EXPERIMENTS.md, "What was tried"), so it is off.
+    # The
     # era-end IoU is measured at the centres either way.
     query_jitter: bool = False
     transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
     # --- network ---
     # N; paper: 16 (8 for categories with few parts). 12 segments the toy chairs and tables
-    # clearly better than 8 within the time budget (README, "What was tried"); 16 is slower
+    # clearly better than 8 within the time budget (EXPERIMENTS.md, "What was tried"); 16
+    # is slower
     # per step and was not better after as many steps.
     branches: int = 12
     hidden: int = 32  # hidden width of D_i and G_i; paper release: 64
     # ef, the encoder's first channel count; paper release: 16. 16 since session 7 (8 before):
-    # it lifted every chair seed by 0.02-0.05 and made a run about 15% longer (README,
-    # "Results"); the encoder is a small part of a step, the N branch MLPs the rest.
+    # it lifted every chair seed by 0.02-0.05 and made a run about 15% longer (EXPERIMENTS.md,
+    # "Results in detail"); the encoder is a small part of a step, the N branch MLPs the rest.
     encoder_width: int = 16
     deform: bool = True  # use the deformers D_i (False = the ablation's affine-only T)
     # The ablation's base model B (Section 4.2; ablation.py): affine=False drops A_i
@@ -220,7 +224,8 @@ class TrainConfig:
     # with existence scores pushed towards 0 or 1. The aim: a branch that the encoder half
     # believes in on a shape that lacks its part (P_i of a few hundredths to 0.7 on armless
     # chairs) wins label(p) = argmax_i P_i G_i(p) wherever the right part's occupancy is low;
-    # a sharper P_i leaves it nothing to win with (README, "Reading it honestly", the gate).
+    # a sharper P_i leaves it nothing to win with (EXPERIMENTS.md, "Reading it honestly",
+    # the gate).
     # None (the default) = the toy category's choice, CATEGORY_SETTINGS: from era 9 on for
     # chairs, never for the rest and for the paper's data.
     existence_temperature_from_era: int | None = None
@@ -232,8 +237,8 @@ class TrainConfig:
     # where it was. The aim: where two parts meet, the part whose template tops out higher
     # takes the shared cells (the seat takes the tops of the legs). Off by default: from era 9
     # on at T_G = 0.5, nine chair seeds moved by -0.001 on average (six seeds had shown
-    # +0.003), at 0.25 six seeds by -0.012, and three table seeds by -0.046 (README, "What
-    # was tried", session 28).
+    # +0.003), at 0.25 six seeds by -0.012, and three table seeds by -0.046 (EXPERIMENTS.md,
+    # "What was tried", session 28).
     template_temperature_from_era: int = 0
     template_temperature: float = 0.5  # T_G of those eras; 0.5 maps a top of 0.90 to 0.988, 0.75 to 0.90
     # Not in the paper or the release: from era `inside_clamp_from_era` on (1-based; 0 =
@@ -242,7 +247,7 @@ class TrainConfig:
     # at a top of its own below 1, and where two parts fill the same cells Eq. 2's squared
     # error let the part with the higher top (the chair's seat) explain them at less loss,
     # so it took the tops of the legs; at or above 1 - c no part gains by taking a cell
-    # (README, "Which side of a boundary the shared cells go to"). None (the default) = the
+    # (EXPERIMENTS.md, "Which side of a boundary the shared cells go to"). None (the default) = the
     # toy category's choice, CATEGORY_SETTINGS: from era 9 on for chairs, never for the rest
     # and for the paper's data.
     inside_clamp_from_era: int | None = None
@@ -262,7 +267,7 @@ class TrainConfig:
     # K; paper: 2N = 32. 11 since session 9 (8 before): with the era-end IoU twice as fast,
     # 11 eras end 7.9 minutes into the main job on 2 threads (9.3 at session 8's slower
     # speed), inside its 9.5-minute cap, and eras 9-11 lifted every category's mean over 3
-    # seeds (README, "Results"). A 12th would not start at session 8's speed.
+    # seeds (EXPERIMENTS.md, "Results in detail"). A 12th would not start at session 8's speed.
     eras: int = 11
     # Wall-clock cap from the program's start (making the data included), checked at era
     # boundaries: no era starts that would end past it. 9.5 leaves half a minute of the main
@@ -272,16 +277,16 @@ class TrainConfig:
     # bfloat16 autocast for the training step's forward pass: matmuls and activations in
     # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a
     # CPU run on a CPU with native bfloat16 (cpu_has_native_bf16), where it made the toy step
-    # 1.5x faster and trained chairs and tables as well (README, "Speed and memory" and
-    # "Results"); off elsewhere (emulated bfloat16 and GPUs were not measured here). The
-    # paper trains in float32.
+    # 1.5x faster and trained chairs and tables as well (EXPERIMENTS.md, "Speed and memory"
+    # and "Results in detail"); off elsewhere (emulated bfloat16 and GPUs were not measured
+    # here). The paper trains in float32.
     bf16: bool = field(default_factory=lambda: not torch.cuda.is_available() and cpu_has_native_bf16())
     lr: float = 1e-3  # Adam learning rate; paper: 2e-4 (a fresh Adam each era, as the release)
     # The learning rate at an era's last step as a fraction of `lr`, reached on a half cosine
     # from `lr` at the era's first step (trainer.era_learning_rate); 1 = constant, as the
     # paper and the release. Not in the paper: an era that ends on small steps ends on
     # settled weights, which is what its keep/revert IoU judges. 0.1 trained chairs worse
-    # and tables no better (README, "What was tried").
+    # and tables no better (EXPERIMENTS.md, "What was tried").
     era_lr_floor: float = 1.0
     # Not in the paper or the release: with a decay d > 0, an era ends on the exponential
     # moving average of its weights (trainer.WeightAverage: a <- d a + (1 - d) w after every
@@ -289,7 +294,8 @@ class TrainConfig:
     # next era starts from it. The idea: constant-lr Adam ends an era on noisy weights, and
     # the average settles them without the smaller steps of era_lr_floor. 0 = off (d = 0
     # would end on the last weights anyway). 0.995 (about an era's last 200 steps) settled the
-    # chairs' reconstruction but lowered the table and lamp means (README, "What was tried").
+    # chairs' reconstruction but lowered the table and lamp means (EXPERIMENTS.md, "What was
+    # tried").
     weight_average: float = 0.0
     revive: bool = True  # the scheme R: revive dead + oldest, keep or revert (False: one plain run)
     dead_threshold: float = 0.1  # a branch is dead below this mean existence; paper: 10%
@@ -297,7 +303,7 @@ class TrainConfig:
     # reconstruction error than the last kept era. The paper says "better"; the tolerance lets
     # a revive that splits or merges a part survive a tiny loss of IoU.
     keep_tolerance: float = 1.05
-    # Not in the paper or the release (session 20's trial, README "What was tried"): an era
+    # Not in the paper or the release (session 20's trial, EXPERIMENTS.md, "What was tried"): an era
     # that the keep rule would revert trains on for one more era from its own weights, with no
     # revives, and is judged again at that era's end against the same kept IoU; reverting then
     # undoes both eras. So a revived branch gets two eras to be rebuilt before its revive is

@@ -1,7 +1,8 @@
 """Why a score is what it is: where a trained model's co-segmentation goes wrong.
 
 The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
-it the five ways that explained the toy runs of this project (README, "Reading it honestly"),
+it the five ways that explained the toy runs of this project (EXPERIMENTS.md, "Reading it
+honestly"),
 and reads one thing that needs no labels (6) and one that needs only the branch -> part
 mapping (7):
 
@@ -41,7 +42,8 @@ mapping (7):
    branch, or bent by D_i. This counts, on the shapes where P_i > 0.5, the entries within
    AT_BOUND of their bound, for the 3 x 3 part and the translation. It needs no labels.
    Widening the bound (`--affine-bound`, `--translation-bound`) did not free the 3 x 3
-   entries: as many sat at a bound of 1 as at 0.5 (README, "What was tried", session 19).
+   entries: as many sat at a bound of 1 as at 0.5 (EXPERIMENTS.md, "What was tried",
+   session 19).
 
 7. **Template tops.** Each template G_i = sigmoid(g_i) levels off inside its part at a
    value of its own, below 1: the squared error of Eq. 2-3 pulls ever more weakly as the

@@ -22,7 +22,7 @@ category settings turn it on for its last eras, `config.py`'s `inside_clamp_from
 
 - `inside_clamp`: inside points are penalised only below 1 - c (and O_sum still above 1),
   the mirror of the release's outside clamp. Where two parts fill the same cell, the part
-  whose template tops out higher no longer explains it at less loss (README, "Which side
+  whose template tops out higher no longer explains it at less loss (EXPERIMENTS.md, "Which side
   of a boundary the shared cells go to").
 
 Shape legend: B shapes, N branches, P points.

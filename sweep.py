@@ -205,8 +205,8 @@ def table_at_eras(runs: list[dict], eras: list[int]) -> str:
 # Not in the paper: keep-or-revert (Section 3.3) chooses between eras of one run by how well
 # they reconstruct the training shapes, without part labels. Applied across the seeds of a
 # category, the same score chooses the run a user without labels would keep; this table says
-# how that choice scores next to the mean and the best seed (README, "Choosing a run
-# without labels").
+# how that choice scores next to the mean and the best seed (EXPERIMENTS.md, "Choosing a
+# run without labels").
 def label_free_pick(runs: list[dict]) -> dict[str, dict]:
     """Per category with more than one run: the run whose kept era reconstructs its training
     shapes best (`recon_iou`; the lowest seed on a tie). Categories with a run that does not

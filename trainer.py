@@ -102,7 +102,7 @@ def sample_batch(voxels, points, values, batch_size, n_points, gen, cell_size: f
 # toy's N = 12 and H = 32, 16,384 points make 25 MB, under glibc's largest mmap threshold
 # (config.MALLOC_MMAP_THRESHOLD, 32 MB), so the blocks freed by one batch serve the next
 # instead of coming back from the kernel as fresh pages. Batches of 32 shapes x 2,048 points
-# (100 MB) took 6.6 s for the era-end IoU of 1,024 shapes; 8 shapes, 3.0 s (README, "Speed
+# (100 MB) took 6.6 s for the era-end IoU of 1,024 shapes; 8 shapes, 3.0 s (EXPERIMENTS.md, "Speed
 # and memory"). The IoU is the same to float rounding (tests/test_trainer.py).
 MEASURE_POINTS = 16384
 
@@ -157,7 +157,7 @@ def new_optimizer(model: DAENet, lr: float) -> torch.optim.Adam:
     """Adam (Section 3.4) over every weight of the model. `foreach=True` updates all of the
     model's weight tensors (25 in the default model) with one call per arithmetic step
     instead of one per tensor: the same arithmetic, so the same weights to the bit, in
-    4.2-5.1 ms a step instead of 6.0-6.5 on sessions 11-12's CPU (README, "Speed and
+    4.2-5.1 ms a step instead of 6.0-6.5 on sessions 11-12's CPU (EXPERIMENTS.md, "Speed and
     memory"); PyTorch picks it by itself only for GPU tensors."""
     return torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
 

@@ -1,5 +1,5 @@
-"""A closed trial's recipe, kept so its README numbers can be reproduced (session 36; README,
-Results, "Seeds 3 and 4, and bfloat16's rounding emulated"). Not part of the method.
+"""A closed trial's recipe, kept so its numbers can be reproduced (session 36; EXPERIMENTS.md,
+"Results in detail", "Seeds 3 and 4, and bfloat16's rounding emulated"). Not part of the method.
 
 It runs `trainer.py` with bfloat16 autocast's rounding emulated in float32: the inputs and the
 output of every matmul of the training step (the branch layers, the encoder's conv3d and
@@ -13,7 +13,8 @@ emulated and about 17 times slower than float32 steps; this costs about a third 
 
 How far it stands in for native bfloat16: not all the way. On table seeds 0-3 its runs of the
 defaults score as float32 runs do (0.795 against 0.785), not as a Xeon's native bfloat16 runs
-(0.834; README, Results, "Half the batch under bfloat16's rounding emulated", session 37).
+(0.834; EXPERIMENTS.md, "Results in detail", "Half the batch under bfloat16's rounding
+emulated", session 37).
 
 Usage, from the repository's root, with any of trainer.py's options:
     python docs/emulate_bf16_rounding.py --category lamp --seed 0 --threads 1 --minutes none --no-figures --out runs/i/lamp-0
