@@ -38,9 +38,14 @@ def source_files() -> list[pathlib.Path]:
     return sorted(ROOT.glob("*.py")) + sorted((ROOT / "docs").glob("*.py"))
 
 
+@pytest.fixture(scope="module")
+def docs() -> dict[str, str]:
+    """Each document's text with its whitespace collapsed, read once for all the files."""
+    return {name: " ".join(p.read_text().split()) for name, p in DOCS.items()}
+
+
 @pytest.mark.parametrize("path", source_files(), ids=lambda p: p.name)
-def test_every_pointer_names_text_in_its_document(path):
-    docs = {name: " ".join(p.read_text().split()) for name, p in DOCS.items()}
+def test_every_pointer_names_text_in_its_document(path, docs):
     missing = [(doc, name) for doc, name in pointers(path.read_text())
                if " ".join(name.split()) not in docs[doc]]
     assert not missing, f"{path.name} points to text its document no longer has: {missing}"
