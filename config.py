@@ -185,15 +185,13 @@ class TrainConfig:
     # lie between cell centres, where a network fitted only at the centres is unconstrained
     # (diagnose.py's unclaimed points). On, it cut those points on the test chairs (3.0%
     # against 4.0%) and trained chairs worse (EXPERIMENTS.md, "What was tried"), so it is off.
-    # The
-    # era-end IoU is measured at the centres either way.
+    # The era-end IoU is measured at the centres either way.
     query_jitter: bool = False
     transductive: bool = False  # True: also train on the test shapes (unlabelled), the paper's protocol
     # --- network ---
     # N; paper: 16 (8 for categories with few parts). 12 segments the toy chairs and tables
     # clearly better than 8 within the time budget (EXPERIMENTS.md, "What was tried"); 16
-    # is slower
-    # per step and was not better after as many steps.
+    # is slower per step and was not better after as many steps.
     branches: int = 12
     hidden: int = 32  # hidden width of D_i and G_i; paper release: 64
     # ef, the encoder's first channel count; paper release: 16. 16 since session 7 (8 before):

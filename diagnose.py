@@ -2,9 +2,8 @@
 
 The paper's metric (Sec. 4.1, `evaluate.py`) is one number per category. This file splits
 it the five ways that explained the toy runs of this project (EXPERIMENTS.md, "Reading it
-honestly"),
-and reads one thing that needs no labels (6) and one that needs only the branch -> part
-mapping (7):
+honestly"), and reads one thing that needs no labels (6) and one that needs only the branch
+-> part mapping (7):
 
 1. **By structure.** The toy shapes carry a structure id (`chair/arms/4legs`,
    `lamp/arc/cone`, ...). A structure that scores far below the others points at the data
