@@ -55,6 +55,7 @@ import branches
 from branches import DEFORMER_SLOPE, DAENet
 from config import PAPER_SETTINGS, TrainConfig, cpu_has_native_bf16, fast_cpu_settings
 from losses import total_loss
+from precision import step_products
 from trainer import new_optimizer, step_precision
 
 PEAK_MATRIX = 2048  # side of the square matmul that measures the peak (large enough to saturate)
@@ -115,7 +116,8 @@ def step_fn(cfg: TrainConfig, model: DAENet, batch, loop: bool = False):
             o_sum, o_max, offsets, existence = forward(loop)
         loss, _ = total_loss(o_sum, o_max, values, offsets, existence, gamma=cfg.gamma)
         optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        with step_products(cfg):  # as trainer.Trainer runs its backward pass
+            loss.backward()
         optimizer.step()
 
     def forward(loop):
@@ -452,13 +454,14 @@ def main(argv=None) -> int:
     peak = matmul_peak_gflops()
     # AMX / AVX512-BF16 where the CPU has them. Without them a bfloat16 matmul is emulated, and
     # the large square one is no peak at all (0.3 GFLOP/s, a minute long, on session 25's AVX2
-    # CPU, while the toy's smaller bfloat16 matmuls ran at 1.7): no bfloat16 peak is measured.
+    # CPU, while the toy's smaller bfloat16 matmuls ran at 1.7): no bfloat16 peak is measured,
+    # and a bfloat16 step's products run on float32 kernels instead (precision.py).
     peak_bf16 = matmul_peak_gflops(dtype=torch.bfloat16) if cpu_has_native_bf16() else None
     toy = TrainConfig()
     paper = paper_config()
     print(f"threads {torch.get_num_threads()}, matmul peak {peak:.1f} GFLOP/s (bfloat16: "
-          + (f"{peak_bf16:.1f})" if peak_bf16 is not None else "no native bfloat16, emulated; its steps are "
-             "measured against the float32 peak)"), flush=True)
+          + (f"{peak_bf16:.1f})" if peak_bf16 is not None else "no native bfloat16; its steps' products "
+             "run on float32 kernels, precision.py, and are measured against the float32 peak)"), flush=True)
     results = {"threads": torch.get_num_threads(), "matmul_peak_gflops": peak,
                "matmul_peak_gflops_bf16": peak_bf16}
     # Each configuration in both precisions (trainer.py --bf16 / --no-bf16); a bf16 step's

@@ -43,7 +43,9 @@ from toy_data import CATEGORIES, CELL_RULES, DEFAULT_CATEGORY
 
 # CPU flags (Linux's /proc/cpuinfo names) of native bfloat16 arithmetic: with either, oneDNN
 # runs bfloat16 matmuls in hardware and `--bf16` makes the toy step faster (README, "Speed
-# and memory"). Without them bfloat16 would be emulated, which was not measured here, so
+# and memory"). Without them PyTorch emulates bfloat16 matmuls, 16 times slower than float32;
+# `--bf16` then computes the step's products on float32 kernels instead (precision.py), the
+# same numbers at about twice a float32 step, still too slow for the main job's budget, so
 # the default stays float32 there.
 NATIVE_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 

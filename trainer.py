@@ -41,6 +41,7 @@ from checkpoints import (load_resumable, prepare_run_dir, remove_stale_temporari
                          write_json)
 from config import TrainConfig, fast_cpu_settings, parse_args
 from losses import era_warmup_weight, total_loss
+from precision import step_arithmetic, step_products
 from shapes import ShapeSet, check_shape_set
 from toy_data import make_toy_set
 
@@ -195,10 +196,14 @@ class WeightAverage:
 
 
 def step_precision(cfg: TrainConfig):
-    """The forward pass of a training step: bfloat16 autocast with `bf16`, else float32."""
+    """The forward pass of a training step: bfloat16 autocast with `bf16`, else float32. On a
+    CPU without native bfloat16, autocast's products run on float32 kernels (precision.py)."""
     if not cfg.bf16:
         return contextlib.nullcontext()
-    return torch.autocast(cfg.device.split(":")[0], dtype=torch.bfloat16)
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.autocast(cfg.device.split(":")[0], dtype=torch.bfloat16))
+    stack.enter_context(step_products(cfg))
+    return stack
 
 
 class Interrupted(KeyboardInterrupt):
@@ -358,7 +363,8 @@ class Trainer:
             if not math.isfinite(loss_value):
                 raise FloatingPointError(self._not_finite_message(k, loss_value, terms))
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            with step_products(cfg):  # the backward pass's products too (precision.py)
+                loss.backward()
             if cfg.era_lr_floor != 1.0:
                 for group in optimizer.param_groups:
                     group["lr"] = era_learning_rate(k, cfg.iters_per_era, cfg.lr, cfg.era_lr_floor)
@@ -547,7 +553,7 @@ def run(cfg: TrainConfig, resume: bool, overwrite: bool = False) -> int:
         f" ({len(train)} + the test shapes, unlabelled)" if n_seen != len(train) else "")
     print(f"DAE-Net on {cfg.data_name()}: {n_train}, {n_test}, "
           f"N={cfg.branches}, {cfg.voxel_resolution}^3 voxels, device {cfg.device} "
-          f"({'bfloat16' if cfg.bf16 else 'float32'} steps), data ready in {time.time() - t0:.1f} s", flush=True)
+          f"({step_arithmetic(cfg)}), data ready in {time.time() - t0:.1f} s", flush=True)
     try:
         with stop_on_ctrl_c(trainer):
             trainer.fit(started=t0)
