@@ -278,8 +278,9 @@ class TrainConfig:
     # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a
     # CPU run on a CPU with native bfloat16 (cpu_has_native_bf16), where it made the toy step
     # 1.5x faster and trained chairs and tables as well (EXPERIMENTS.md, "Speed and memory"
-    # and "Results in detail"); off elsewhere (emulated bfloat16 and GPUs were not measured
-    # here). The paper trains in float32.
+    # and "Results in detail"); off elsewhere: without native kernels a bfloat16 step costs
+    # about twice a float32 one even with precision.py's float32 products, too slow for the
+    # main job (GPUs were not measured here). The paper trains in float32.
     bf16: bool = field(default_factory=lambda: not torch.cuda.is_available() and cpu_has_native_bf16())
     lr: float = 1e-3  # Adam learning rate; paper: 2e-4 (a fresh Adam each era, as the release)
     # The learning rate at an era's last step as a fraction of `lr`, reached on a half cosine

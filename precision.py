@@ -19,7 +19,7 @@ step's is 5-27% away (`python precision.py --checkpoint RUN/checkpoint.pt` measu
 run's weights and one batch of its shapes; session 40, on three runs' weights;
 `tests/test_precision.py` pins a tiny case). The rest of the step is the real autocast, so
 nothing else is re-implemented.
-A toy step costs about twice a float32 step (116.0 against 59.8 ms, `python bench.py --quick`,
+A toy step costs about twice a float32 step (83.3 against 40.0 ms, `python bench.py --quick`,
 session 40's AMD EPYC), against 16 times with PyTorch's emulated kernels; what such steps
 train to is in EXPERIMENTS.md, "Native bfloat16's numbers on a CPU without it".
 
@@ -35,7 +35,7 @@ import math
 
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
-from torch.utils._pytree import tree_map
+from torch.utils._pytree import tree_flatten, tree_map
 
 from config import cpu_has_native_bf16
 
@@ -58,10 +58,8 @@ def _round(x):
 
 
 def _has_bf16(args, kwargs) -> bool:
-    found = []
-    tree_map(lambda x: found.append(x.dtype == torch.bfloat16) if isinstance(x, torch.Tensor) else None,
-             (args, kwargs))
-    return any(found)
+    return any(isinstance(x, torch.Tensor) and x.dtype == torch.bfloat16
+               for x in tree_flatten((args, kwargs))[0])
 
 
 class Float32Products(TorchDispatchMode):
@@ -87,8 +85,9 @@ def bf16_products_needed(cfg) -> bool:
 
 
 def step_products(cfg):
-    """The context a whole training step runs in: Float32Products where `bf16_products_needed`,
-    else nothing (float32 steps, native bfloat16 and GPUs run as they always have)."""
+    """The context a training step's forward and backward passes run in: Float32Products where
+    `bf16_products_needed`, else nothing (float32 steps, native bfloat16 and GPUs run as they
+    always have)."""
     return Float32Products() if bf16_products_needed(cfg) else contextlib.nullcontext()
 
 
