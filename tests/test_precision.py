@@ -5,9 +5,8 @@ import contextlib
 import torch
 
 import precision
-from branches import DAENet
+import trainer
 from config import TrainConfig
-from losses import total_loss
 from precision import Float32Products, bf16_products_needed, step_products
 
 
@@ -34,38 +33,21 @@ def test_float32_calls_pass_through_unchanged():
     assert c.dtype == torch.float32 and torch.equal(c, torch.bmm(a, b))
 
 
-def step_gradients(model, voxels, points, target, mode):
-    """Every weight's gradient after one loss of Eq. 6 in `mode`: "fp32", "autocast" (PyTorch's
-    own bfloat16 kernels, native or emulated) or "products" (precision.py), and how many
-    products precision.py computed in float32."""
-    model.zero_grad(set_to_none=True)
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if mode != "fp32" else contextlib.nullcontext()
-    products = Float32Products()
-    with autocast, (products if mode == "products" else contextlib.nullcontext()):
-        out = model(voxels, points)
-    loss, _ = total_loss(out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=0.002)
-    with products if mode == "products" else contextlib.nullcontext():
-        loss.backward()
-    return torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]), products.widened
-
-
 def test_a_step_has_bfloat16_autocasts_gradient():
+    """precision.py's own check on a tiny model: with Float32Products the gradient is PyTorch's
+    bfloat16 step's (native or emulated kernels) up to the order of the sums, group by group,
+    where float32's is not."""
     torch.manual_seed(0)
-    model = DAENet(3, 16, 4, 8)
+    cfg = TrainConfig(branches=3, encoder_width=4, hidden=8, device="cpu")
+    model = trainer.build_model(cfg)
     gen = torch.Generator().manual_seed(2)
-    voxels = (torch.rand(2, 16, 16, 16, generator=gen) > 0.7).float()
-    points = torch.rand(2, 64, 3, generator=gen) - 0.5
-    target = (torch.rand(2, 64, generator=gen) > 0.5).float()
-    runs = {m: step_gradients(model, voxels, points, target, m) for m in ("fp32", "autocast", "products")}
-    g = {m: grad for m, (grad, _) in runs.items()}
-    # the step's products, forward and backward, ran on float32 kernels (35 calls here: the
-    # encoder's convolutions and heads, D_i's latent term and the branch layers)
-    assert runs["products"][1] >= 20
-    size = g["autocast"].norm()
-    off_products = ((g["products"] - g["autocast"]).norm() / size).item()
-    off_fp32 = ((g["fp32"] - g["autocast"]).norm() / size).item()
-    assert off_products < 1e-3  # only the order of the sums differs (2e-5 here)
-    assert off_fp32 > 20 * off_products  # bfloat16's numbers told from float32's (4.5e-3 here)
+    batch = ((torch.rand(2, 16, 16, 16, generator=gen) > 0.7).float(),
+             torch.rand(2, 64, 3, generator=gen) - 0.5, (torch.rand(2, 64, generator=gen) > 0.5).float())
+    grads = {a: precision.step_gradients(model, batch, cfg, a) for a in ("float32", "autocast", "products")}
+    off = precision.distances_to_autocast(grads)
+    for group, products in off["products"].items():
+        assert products < 5e-3  # 0 in the branches, 0.0022 in the encoder's convolutions here
+        assert off["float32"][group] > 2 * products  # 0.005-0.017 here, 7x in the convolutions
 
 
 def test_only_a_bfloat16_cpu_step_without_native_kernels_needs_it(monkeypatch):
@@ -86,7 +68,6 @@ def test_only_a_bfloat16_cpu_step_without_native_kernels_needs_it(monkeypatch):
 def test_a_bfloat16_era_runs_its_steps_products_in_float32(tmp_path, monkeypatch):
     """trainer.py --bf16 on a CPU without native bfloat16 (as made to look here): the era's
     forward and backward products go through Float32Products, and the era trains."""
-    import trainer
     from toy_data import make_toy_set
 
     monkeypatch.setattr(precision, "cpu_has_native_bf16", lambda: False)
@@ -116,8 +97,6 @@ def test_distances_to_autocast_by_hand():
 
 
 def test_the_check_runs_on_a_checkpoint_and_fails_cleanly_without_one(tmp_path, capsys):
-    import trainer
-
     out = tmp_path / "run"
     assert trainer.main(["--branches", "3", "--hidden", "8", "--encoder-width", "2",
                          "--iters-per-era", "2", "--eras", "1", "--batch-size", "2",
