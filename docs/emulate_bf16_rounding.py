@@ -14,7 +14,9 @@ emulated and about 17 times slower than float32 steps; this costs about a third 
 How far it stands in for native bfloat16: not all the way. On table seeds 0-3 its runs of the
 defaults score as float32 runs do (0.795 against 0.785), not as a Xeon's native bfloat16 runs
 (0.834; EXPERIMENTS.md, "Results in detail", "Half the batch under bfloat16's rounding
-emulated", session 37).
+emulated", session 37). Its gradient is as far from a real bfloat16 step's as float32's is:
+the activations, sigmoids and sums stay in float32 here. `precision.py` (session 40, what
+`trainer.py --bf16` now does on such a CPU) gives the whole of autocast's numbers instead.
 
 Usage, from the repository's root, with any of trainer.py's options:
     python docs/emulate_bf16_rounding.py --category lamp --seed 0 --threads 1 --minutes none --no-figures --out runs/i/lamp-0
