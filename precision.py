@@ -104,7 +104,7 @@ def step_gradients(model, batch, cfg, arithmetic: str) -> dict[str, torch.Tensor
     """Each weight's gradient of Eq. 6 (the run's settings of its last era, regularisers at full
     weight) on `batch`, in `arithmetic`: "float32", "autocast" (PyTorch's own bfloat16 kernels,
     native or emulated) or "products" (autocast with Float32Products)."""
-    from losses import total_loss
+    from trainer import era_loss  # late: trainer.py imports this file
 
     voxels, points, target = batch
     autocast = (torch.autocast("cpu", dtype=torch.bfloat16) if arithmetic != "float32"
@@ -113,13 +113,7 @@ def step_gradients(model, batch, cfg, arithmetic: str) -> dict[str, torch.Tensor
     model.zero_grad(set_to_none=True)
     with autocast, products():
         out = model(voxels, points)
-    era = cfg.eras - 1
-    loss, _ = total_loss(out.o_sum, out.o_max, target, out.offsets, out.existence,
-                         gamma=cfg.era_gamma(era), alpha=cfg.alpha, beta=cfg.beta,
-                         outside_clamp=cfg.outside_clamp, inside_clamp=cfg.era_inside_clamp(era),
-                         deform_weight=out.template_occupancy if cfg.mask_offsets else None,
-                         sum_weight=cfg.sum_weight, affine_offset=out.affine_offset,
-                         affine_weight=cfg.affine_weight)
+    loss, _ = era_loss(cfg, cfg.eras - 1, out, target)
     with products():
         loss.backward()
     return {name: w.grad.clone() for name, w in model.named_parameters() if w.grad is not None}

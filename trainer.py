@@ -206,6 +206,19 @@ def step_precision(cfg: TrainConfig):
     return stack
 
 
+def era_loss(cfg: TrainConfig, era: int, out, target: torch.Tensor, regulariser_scale: float = 1.0):
+    """Eq. 6 on a forward pass `out` (branches.BranchOutput) as era `era` (0-based) of a run of
+    `cfg` weighs it, regularisers times `regulariser_scale`: (loss, its terms)."""
+    return total_loss(
+        out.o_sum, out.o_max, target, out.offsets, out.existence,
+        gamma=cfg.era_gamma(era),  # cfg.gamma, or cfg.late_gamma in the late eras
+        alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp,
+        inside_clamp=cfg.era_inside_clamp(era),  # None (the paper), or c in the late eras
+        deform_weight=out.template_occupancy if cfg.mask_offsets else None,
+        regulariser_scale=regulariser_scale, sum_weight=cfg.sum_weight,
+        affine_offset=out.affine_offset, affine_weight=cfg.affine_weight)
+
+
 class Interrupted(KeyboardInterrupt):
     """Training stopped at a safe point (between two steps) after a Ctrl-C."""
 
@@ -341,8 +354,6 @@ class Trainer:
         the loss and of each of its terms."""
         cfg, model = self.cfg, self.model
         optimizer = new_optimizer(model, cfg.lr)  # a fresh Adam per era (release)
-        gamma = cfg.era_gamma(self.era)  # cfg.gamma, or cfg.late_gamma in the late eras
-        inside_clamp = cfg.era_inside_clamp(self.era)  # None (the paper), or c in the late eras
         sums: dict[str, float] = {}  # per term of Eq. 6 (and the affine term when A_i exists)
         average = WeightAverage(model, cfg.weight_average) if cfg.weight_average else None
         for k in range(cfg.iters_per_era):
@@ -353,12 +364,7 @@ class Trainer:
             with step_precision(cfg):
                 out = model(V, p)
             scale = era_warmup_weight(k, cfg.iters_per_era) if cfg.warmup else 1.0
-            loss, terms = total_loss(
-                out.o_sum, out.o_max, target, out.offsets, out.existence, gamma=gamma,
-                alpha=cfg.alpha, beta=cfg.beta, outside_clamp=cfg.outside_clamp, inside_clamp=inside_clamp,
-                deform_weight=out.template_occupancy if cfg.mask_offsets else None,
-                regulariser_scale=scale, sum_weight=cfg.sum_weight,
-                affine_offset=out.affine_offset, affine_weight=cfg.affine_weight)
+            loss, terms = era_loss(cfg, self.era, out, target, scale)
             loss_value = loss.item()  # one sync per step, needed for the era's mean anyway
             if not math.isfinite(loss_value):
                 raise FloatingPointError(self._not_finite_message(k, loss_value, terms))
