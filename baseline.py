@@ -159,19 +159,21 @@ def ideal_labels(grids: np.ndarray, points: np.ndarray, rng: np.random.Generator
 
 def resolution_ceiling(category: str, n_shapes: int = 100, resolution: int = 16,
                        cells: str = "max", split: str = "test", seed: int = 0,
-                       owners=None) -> float:
+                       owners=None, table_feet: bool = True) -> float:
     """The mIoU of `ideal_labels` on a toy split's labelled surface points, each part's cells
     filled by `cells` at `resolution`: the points a run with `--sample-resolution resolution`
     is scored on (make_toy_set's defaults otherwise, as `trainer.load_data` calls it).
     `owners`: None = every part keeps all its cells; "random" = each cell two parts fill is
     kept by one (`one_owner_per_cell`, the parts in a random order per shape); a sequence of
-    part indices = kept by the first of them in that order, in every shape."""
-    shapes = make_toy_set(category, split, n_shapes, seed, sample_resolution=resolution, cells=cells)
+    part indices = kept by the first of them in that order, in every shape. `table_feet`: as
+    make_toy_set's."""
+    shapes = make_toy_set(category, split, n_shapes, seed, sample_resolution=resolution, cells=cells,
+                          table_feet=table_feet)
     stream, n_parts = shape_stream(category, split, seed), len(CATEGORIES[category])
     rng = np.random.default_rng(seed)
     predicted = []
     for i, points in enumerate(shapes.surface_points):
-        prims, _ = draw_shape(category, np.random.default_rng([*stream, i]))
+        prims, _ = draw_shape(category, np.random.default_rng([*stream, i]), table_feet)
         grids = part_grids(prims, n_parts, resolution, cells)
         if owners is not None:
             grids = one_owner_per_cell(grids, rng.permutation(n_parts) if owners == "random" else owners)

@@ -181,6 +181,12 @@ class TrainConfig:
     # with every 64^3 sub-cell beside an inside one inside too, so every labelled surface
     # point lies in an inside cell (toy_data.make_toy_set).
     toy_cells: str = "max"
+    # False: every pedestal table stands on its column alone, without the foot (a disc or a
+    # cross of bars on the floor, labelled legs) that the runs take for a low shelf
+    # (toy_data.make_toy_set's `table_feet`; EXPERIMENTS.md, "Tables without the pedestal's
+    # foot"). It changes the data, not the method, so the default keeps the data that every
+    # recorded number was measured on.
+    toy_table_feet: bool = True
     # Move each training query point to a uniform random place inside its cell of the
     # sample grid, with the cell's own target V[p] (a voxel's occupancy holds at every place
     # in it), instead of always the cell centre. The labelled surface points that are scored
@@ -418,13 +424,18 @@ class TrainConfig:
             raise ValueError(f"{option('toy_cells')} must be one of {list(CELL_RULES)}, got {self.toy_cells!r}")
         if not self.data and self.category not in CATEGORIES:
             raise ValueError(f"unknown toy category {self.category!r}; choose from {sorted(CATEGORIES)}")
+        if not self.toy_table_feet and (self.data or self.category != "table"):
+            other = self.data or f"toy {self.category!r}"
+            raise ValueError(f"--no-toy-table-feet changes the toy tables only, not {other}")
 
     def run_dir(self) -> str:
         name = os.path.splitext(os.path.basename(self.data))[0] if self.data else self.category
         return self.out or os.path.join("runs", f"{name}-{self.seed}")
 
     def data_name(self) -> str:
-        return self.data if self.data else f"toy '{self.category}'"
+        if self.data:
+            return self.data
+        return f"toy '{self.category}'" + ("" if self.toy_table_feet else " (pedestals without a foot)")
 
 
 # What a run whose config.json (or checkpoint) predates a field did, where that differs from

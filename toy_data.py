@@ -135,7 +135,10 @@ def _chair(rng):
     return prims, f"chair/{'arms' if arms else 'noarms'}/{legs}"
 
 
-def _table(rng):
+def _table(rng, feet=True):
+    """A table; `feet`=False stands a pedestal on its column alone (`make_toy_set`'s
+    `table_feet`), with every random draw as with its foot, so the other shapes and parts
+    are the same."""
     TOP, LEGS, SHELF = range(3)
     H, W, D = rng.uniform(0.25, 0.95), rng.uniform(0.55, 0.95), rng.uniform(0.35, 0.95)
     top_t = rng.uniform(0.1, 0.26)
@@ -148,7 +151,7 @@ def _table(rng):
         prims = [box((0, H - top_t / 2, 0), (W, top_t, D), TOP)]
     span = 0.7 if round_top else 1.0  # legs of a round top stand inside the disc
     leg_prims = _legs(rng, legs, span * W, span * D, H - top_t, LEGS)
-    prims += leg_prims
+    prims += leg_prims if feet or legs != "pedestal" else leg_prims[:1]  # [column, foot...]
     shelf_t = rng.uniform(0.1, 0.14)
     room = H - top_t - shelf_t - 0.08  # highest shelf bottom leaving a gap under the top
     lowest = 0.03  # the shelf's lowest bottom: just off the floor, or clear above a pedestal's foot
@@ -245,10 +248,11 @@ def _normalise(prims, rng):
             for p in prims]
 
 
-def draw_shape(category, rng):
-    """One shape's primitives and structure id; redrawn until no primitive is too thin."""
+def draw_shape(category, rng, table_feet=True):
+    """One shape's primitives and structure id; redrawn until no primitive is too thin.
+    `table_feet`: see make_toy_set."""
     for _ in range(MAX_REDRAWS):
-        prims, structure = BUILDERS[category](rng)
+        prims, structure = _table(rng, table_feet) if category == "table" else BUILDERS[category](rng)
         prims = _normalise(prims, rng)
         if min(p.thickness() for p in prims) >= MIN_THICKNESS:
             return prims, structure
@@ -340,7 +344,8 @@ def shape_stream(category: str, split: str, seed: int) -> tuple[int, int, int]:
 def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shapes: int = 256,
                  seed: int = 0, voxel_resolution: int = 16, sample_resolution: int = 16,
                  n_points: int = 2048, n_surface: int = 1024,
-                 base_resolution: int = DEFAULT_BASE_RESOLUTION, cells: str = "max") -> ShapeSet:
+                 base_resolution: int = DEFAULT_BASE_RESOLUTION, cells: str = "max",
+                 table_feet: bool = True) -> ShapeSet:
     """`n_shapes` toy shapes of one category. Shape i of a split depends only on
     (seed, split, category, i), so the same call is bit-identical and a smaller set is a
     prefix of a larger one; train and test never share a random stream.
@@ -356,7 +361,12 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
     point lies in an inside cell of V, as a voxelisation that fills every voxel the surface
     passes through would have it; "max" leaves about 12% of them in empty cells (where a
     face ends within the first eighth of a cell, short of its first sub-cell centre). Part
-    labels and surface points do not depend on it."""
+    labels and surface points do not depend on it.
+
+    `table_feet`=False leaves out the foot of every pedestal table (a disc or cross on the
+    floor, labelled legs, that looks like a low shelf: EXPERIMENTS.md, "Tables without the
+    pedestal's foot"); the tables' draws are unchanged, so every other shape and part is
+    as with the foot (unless the foot alone was too thin and its shape was redrawn)."""
     _check_choice("category", category, CATEGORIES)
     _check_choice("split", split, SPLITS)
     _check_choice("base_resolution", base_resolution, BASE_RESOLUTIONS)
@@ -364,6 +374,8 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
     _check_choice("voxel_resolution", voxel_resolution, below_base)
     _check_choice("sample_resolution", sample_resolution, below_base)
     _check_choice("cells", cells, CELL_RULES)
+    if not table_feet and category != "table":
+        raise ValueError(f"table_feet=False changes the tables only, not {category!r}")
     if not 1 <= n_points <= sample_resolution ** 3:
         raise ValueError(f"n_points must be in 1..{sample_resolution ** 3} "
                          f"(sample_resolution^3), got {n_points}")
@@ -374,7 +386,7 @@ def make_toy_set(category: str = DEFAULT_CATEGORY, split: str = "train", n_shape
     stream = shape_stream(category, split, seed)
     for i in range(n_shapes):
         rng = np.random.default_rng([*stream, i])
-        prims, structure = draw_shape(category, rng)  # the first draws of shape i's stream
+        prims, structure = draw_shape(category, rng, table_feet)  # the first draws of shape i's stream
         fine = occupancy(prims, base_resolution)  # (Rb, Rb, Rb)
         # V is binary: "fraction" keeps max-pooled voxels and changes only the values V[p]
         binary = cells if cells in ("centre", "grown") else "max"  # the rule of V and the query cells

@@ -66,7 +66,7 @@ def load_data(cfg: TrainConfig, sample_resolution: int | None = None) -> tuple[S
         train = load_hdf5_set(cfg.data, with_labels=False, **res)
         return train, (load_hdf5_set(cfg.test_data, **res) if cfg.test_data else None)
     common = dict(category=cfg.category, seed=cfg.data_seed, voxel_resolution=cfg.voxel_resolution,
-                  sample_resolution=R, cells=cfg.toy_cells)
+                  sample_resolution=R, cells=cfg.toy_cells, table_feet=cfg.toy_table_feet)
     train = make_toy_set(split="train", n_shapes=cfg.n_train, **common)
     test = make_toy_set(split="test", n_shapes=cfg.n_test, **common)
     return train, test

@@ -246,6 +246,8 @@ def test_bad_inputs_raise_clear_errors():
         make_toy_set("chair", sample_resolution=20)
     with pytest.raises(ValueError, match="n_points"):
         make_toy_set("chair", n_points=16 ** 3 + 1)
+    with pytest.raises(ValueError, match="tables only.*lamp"):
+        make_toy_set("lamp", table_feet=False)
 
 
 def _drawn(category, n=300, seed=0):
@@ -284,6 +286,55 @@ def test_parts_that_look_alike_are_kept_apart():
             shade = min(_bottom(p) for p in prims if p.label == SHADE)
             assert shade >= base + toy_data.ARC_CLEARANCE - 1e-9, structure
     assert pedestal_shelves > 5 and arcs > 50  # both cases were really drawn
+
+
+def test_tables_without_feet_lose_only_the_pedestals_foot():
+    """`table_feet=False` keeps every random draw: the same structures, the same non-pedestal
+    tables to the bit, and each pedestal table's primitives minus its foot, so that its legs
+    are the column alone and stand on the floor where the foot stood."""
+    LEGS = 1
+    rngs = lambda: [np.random.default_rng([5, i]) for i in range(200)]
+    pedestals = 0
+    for a, b in zip(rngs(), rngs()):
+        (feet, structure), (none, same) = toy_data._table(a), toy_data._table(b, feet=False)
+        assert same == structure
+        if "pedestal" not in structure:
+            assert len(none) == len(feet) and all(
+                np.array_equal(p.centre, q.centre) and np.array_equal(p.size, q.size) for p, q in zip(feet, none))
+            continue
+        pedestals += 1
+        legs = [p for p in none if p.label == LEGS]
+        assert len(legs) == 1 and legs[0].kind == "cylinder"  # the column
+        assert len(feet) - len(none) in (1, 2)  # a round foot or a cross of two bars
+        assert _bottom(legs[0]) == pytest.approx(0.0)
+        others = lambda prims: [(p.kind, *p.centre, *p.size) for p in prims if p.label != LEGS]
+        assert others(feet) == others(none)
+    assert pedestals > 20
+
+
+def test_tables_without_feet_have_their_legs_points_on_the_column_only():
+    """On the scored data: without a foot, a pedestal's legs points lie on its column (the
+    y axis, where `_normalise` keeps it), none farther out than the column's side; with the
+    foot, some lie farther out."""
+    kw = dict(n_shapes=12, n_points=512, n_surface=256)
+    feet, none = make_toy_set("table", **kw), make_toy_set("table", table_feet=False, **kw)
+    assert feet.structures == none.structures and "pedestal" in " ".join(feet.structures)
+    for i, structure in enumerate(feet.structures):
+        if "pedestal" not in structure:
+            assert torch.equal(feet.voxels[i], none.voxels[i])
+            continue
+        reach = [np.linalg.norm(data.surface_points[i][data.surface_labels[i] == 1][:, [0, 2]], axis=1)
+                 for data in (feet, none)]  # each legs point's distance from the y axis
+        assert reach[1].max() - np.median(reach[1]) < 1e-4, structure  # the column's side
+        assert reach[0].max() > reach[1].max() + 0.01, structure
+        assert feet.voxels[i].sum() > none.voxels[i].sum()
+
+
+def test_the_table_feet_option_is_only_for_tables():
+    from config import TrainConfig
+    with pytest.raises(ValueError, match="table"):
+        TrainConfig(category="chair", toy_table_feet=False).validate()
+    TrainConfig(category="table", toy_table_feet=False).validate()
 
 
 def test_a_mirrored_primitive_is_the_mirror_image():
