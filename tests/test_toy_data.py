@@ -294,21 +294,21 @@ def test_tables_without_feet_lose_only_the_pedestals_foot():
     are the column alone and stand on the floor where the foot stood."""
     LEGS = 1
     rngs = lambda: [np.random.default_rng([5, i]) for i in range(200)]
+    described = lambda prims, but=None: [(p.kind, p.label, *p.centre, *p.size) for p in prims
+                                         if p.label != but]
     pedestals = 0
     for a, b in zip(rngs(), rngs()):
         (feet, structure), (none, same) = toy_data._table(a), toy_data._table(b, feet=False)
         assert same == structure
         if "pedestal" not in structure:
-            assert len(none) == len(feet) and all(
-                np.array_equal(p.centre, q.centre) and np.array_equal(p.size, q.size) for p, q in zip(feet, none))
+            assert described(feet) == described(none)
             continue
         pedestals += 1
         legs = [p for p in none if p.label == LEGS]
         assert len(legs) == 1 and legs[0].kind == "cylinder"  # the column
         assert len(feet) - len(none) in (1, 2)  # a round foot or a cross of two bars
         assert _bottom(legs[0]) == pytest.approx(0.0)
-        others = lambda prims: [(p.kind, *p.centre, *p.size) for p in prims if p.label != LEGS]
-        assert others(feet) == others(none)
+        assert described(feet, but=LEGS) == described(none, but=LEGS)
     assert pedestals > 20
 
 
