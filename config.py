@@ -184,8 +184,8 @@ class TrainConfig:
     # False: every pedestal table stands on its column alone, without the foot (a disc or a
     # cross of bars on the floor, labelled legs) that the runs take for a low shelf
     # (toy_data.make_toy_set's `table_feet`; EXPERIMENTS.md, "Tables without the pedestal's
-    # foot"). It changes the data, not the method, so the default keeps the data that every
-    # recorded number was measured on.
+    # foot"). It changes the data, not the method; the default keeps the foot (decided in
+    # session 42: README.md, "Where the bar stands").
     toy_table_feet: bool = True
     # Move each training query point to a uniform random place inside its cell of the
     # sample grid, with the cell's own target V[p] (a voxel's occupancy holds at every place
