@@ -129,12 +129,23 @@ def from_era_on(start: int, era: int) -> bool:
 # tried", session 29). On tables (3 seeds) it lowered the mean by 0.022, on lamps it moved
 # it by +0.001, so they keep the paper's squared error.
 LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default gamma
+# Tables train on half the batch with twice the steps (8 shapes a step, 2,000 steps an era;
+# since session 43): as the main job on an AMD EPYC (float32 steps, 8-10 of the 11 eras in
+# the cap) it lifted the table's mean over seeds 0-5 from 0.791 to 0.822 (+0.031, no seed
+# down by more than 0.018), and on one thread over the same seeds by 0.016 (EXPERIMENTS.md,
+# "Half the batch as the table's main job"). It was not measured with native bfloat16. On
+# chairs the main job scored lower with it (0.883 against 0.894, seed 0, session 35), on
+# lamps level (0.826 against 0.817 over three seeds, one down by 0.056; session 42), so
+# they keep 16 shapes and 1,000 steps.
+HALF_BATCH, TWICE_THE_STEPS = 8, 2000
 CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9,
                   inside_clamp_from_era=9),
+    "table": dict(batch_size=HALF_BATCH, iters_per_era=TWICE_THE_STEPS),
 }
-NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # tables, lamps, the paper's data
-                            existence_temperature_from_era=0, inside_clamp_from_era=0)
+NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # lamps, the paper's data
+                            existence_temperature_from_era=0, inside_clamp_from_era=0,
+                            batch_size=16, iters_per_era=1000)
 
 
 def category_settings(category: str | None) -> dict:
@@ -269,7 +280,9 @@ class TrainConfig:
     warmup: bool = True  # release: regularisers ramp 0.001x -> 1x within each era (losses.era_warmup_weight)
     affine_weight: float = 0.0  # weight of the release's affine term (losses.affine_loss); paper and release: 0
     # --- optimisation and the training scheme (Section 3.3-3.4) ---
-    iters_per_era: int = 1000  # M; paper: 125,000
+    # M; paper: 125,000. None (the default) = the toy category's choice, CATEGORY_SETTINGS:
+    # 2,000 for tables, 1,000 for the rest and for the paper's data
+    iters_per_era: int | None = None
     # K; paper: 2N = 32. 11 since session 9 (8 before): with the era-end IoU twice as fast,
     # 11 eras end 7.9 minutes into the main job on 2 threads (9.3 at session 8's slower
     # speed), inside its 9.5-minute cap, and eras 9-11 lifted every category's mean over 3
@@ -279,7 +292,9 @@ class TrainConfig:
     # boundaries: no era starts that would end past it. 9.5 leaves half a minute of the main
     # job's 10 for the final scores and figures (under 10 s in the quick start). None = no cap.
     minutes: float | None = 9.5
-    batch_size: int = 16  # shapes per step; paper: 16
+    # shapes per step; paper: 16. None (the default) = the toy category's choice,
+    # CATEGORY_SETTINGS: 8 for tables, 16 for the rest and for the paper's data
+    batch_size: int | None = None
     # bfloat16 autocast for the training step's forward pass: matmuls and activations in
     # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a
     # CPU run on a CPU with native bfloat16 (cpu_has_native_bf16), where it made the toy step
@@ -442,6 +457,7 @@ class TrainConfig:
 # the field's default now: such runs trained in float32, with one gamma throughout, the
 # release's existence P_i (temperature 1) and the paper's squared error inside (no inside
 # clamp). (The template temperature's default, 0 = never, is already what older runs did.)
+# (batch_size and iters_per_era are in NO_CATEGORY_SETTINGS too, but every run saved them.)
 BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.
@@ -481,7 +497,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
         if f.name in NO_CATEGORY_SETTINGS:  # default None: the toy category's choice
             chosen = "".join(f"{c}: {s[f.name]}, " for c, s in CATEGORY_SETTINGS.items() if f.name in s)
             ap.add_argument(flag, type=type(NO_CATEGORY_SETTINGS[f.name]), default=None,
-                            help="see TrainConfig in config.py (default: the toy category's, "
+                            help=HELP.get(f.name, "see TrainConfig in config.py") + " (default: the toy category's, "
                             f"config.CATEGORY_SETTINGS; {chosen}else {NO_CATEGORY_SETTINGS[f.name]})")
         elif f.name == "device":
             ap.add_argument(flag, default=None, choices=["cpu", "cuda"], help="cuda when available")

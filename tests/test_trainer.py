@@ -507,6 +507,21 @@ def test_each_toy_category_chooses_its_own_late_gamma():
         [0.002, 0.01, 0.01, 0.01]
 
 
+def test_only_the_table_trains_on_half_the_batch_with_twice_the_steps():
+    """The table's own choice (config.CATEGORY_SETTINGS): 8 shapes a step and 2,000 steps an
+    era; the chair, the lamp and the paper's data keep 16 and 1,000; a value given always wins."""
+    def batch(cfg):
+        return cfg.batch_size, cfg.iters_per_era
+    assert batch(TrainConfig(category="table")) == batch(config.parse_args(["--category", "table"])[0]) == (8, 2000)
+    for other in [TrainConfig(), TrainConfig(category="lamp"), TrainConfig(category="table", data=__file__),
+                  config.parse_args([])[0], config.parse_args(["--category", "lamp"])[0]]:
+        assert batch(other) == (16, 1000)
+    assert batch(config.parse_args(["--category", "table", "--batch-size", "16"])[0]) == (16, 2000)
+    assert batch(config.parse_args(["--category", "table", "--iters-per-era", "1000"])[0]) == (8, 1000)
+    assert batch(config.parse_args(["--batch-size", "8", "--iters-per-era", "2000"])[0]) == (8, 2000)
+    assert batch(config.parse_args(["--category", "table", "--paper"])[0]) == (16, 125_000)
+
+
 def two_eras_each(tmp_path, tiny_data, settings: dict[str, dict]) -> list[tuple]:
     """(trainer, its weights after era 1) for two eras of a tiny run with each named setting."""
     runs = []
