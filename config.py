@@ -218,6 +218,11 @@ class TrainConfig:
     # "Results in detail"); the encoder is a small part of a step, the N branch MLPs the rest.
     encoder_width: int = 16
     deform: bool = True  # use the deformers D_i (False = the ablation's affine-only T)
+    # Not in the paper or the release: the first `affine_only_eras` eras train without D_i
+    # (dp = 0, the ablation's T), so that each part is placed by A_i alone before its
+    # template can be bent into another part's shape; D_i joins from the next era on
+    # (TrainConfig.era_deform). A step without D_i costs about half. 0 = D_i from the start.
+    affine_only_eras: int = 0
     # The ablation's base model B (Section 4.2; ablation.py): affine=False drops A_i
     # (p_i^local = p), template_latent=True conditions G_i on the shape's Z_i, G_i(p, Z_i).
     affine: bool = True  # use the affine transforms A_i (False = the ablation's B)
@@ -365,6 +370,11 @@ class TrainConfig:
         """Whether era `era` (0-based) trains on the `fine_resolution` grid (`fine_from_era`)."""
         return from_era_on(self.fine_from_era, era)
 
+    def era_deform(self, era: int) -> bool:
+        """Whether era `era` (0-based) trains with the deformers D_i: `deform`, after the
+        first `affine_only_eras` eras."""
+        return self.deform and era >= self.affine_only_eras
+
     def era_gamma(self, era: int) -> float:
         """The weight of L_sparse in era `era` (0-based): `late_gamma` from `late_gamma_from_era` on."""
         return self.late_gamma if from_era_on(self.late_gamma_from_era, era) else self.gamma
@@ -394,7 +404,8 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "late_gamma_from_era",
+        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "affine_only_eras",
+                     "late_gamma_from_era",
                      "existence_temperature_from_era", "template_temperature_from_era",
                      "inside_clamp_from_era"]:
             if getattr(self, name) < 0:

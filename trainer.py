@@ -321,6 +321,7 @@ class Trainer:
                   "existence_temperature": cfg.era_existence_temperature(self.era),
                   "template_temperature": cfg.era_template_temperature(self.era),
                   "inside_clamp": cfg.era_inside_clamp(self.era),
+                  "deform": cfg.era_deform(self.era),
                   "revived": revived, "dead": dead, "ages": list(self.ages),
                   "existence_rate": [round(r, 4) for r in rate.tolist()],
                   "alive": int((self.existence_rate >= cfg.dead_threshold).sum()),
@@ -343,6 +344,7 @@ class Trainer:
         # Every T_i of P_i: 1, or lower in the late eras (revive(i) below sets its branch's back
         # to 1; a revert restores the kept era's). T_G of every G_i likewise.
         model.encoder.existence_temperature.fill_(cfg.era_existence_temperature(self.era))
+        model.use_deform = cfg.era_deform(self.era)  # without D_i in the first affine_only_eras
         model.branches.template_temperature.fill_(cfg.era_template_temperature(self.era))
         for i in revived:
             model.revive(i)

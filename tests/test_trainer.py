@@ -543,6 +543,36 @@ def assert_era_1_same_then_apart(plain: tuple, changed: tuple) -> None:
     assert a.history[1]["losses"]["loss"] != b.history[1]["losses"]["loss"]
 
 
+def test_affine_only_eras_train_without_the_deformers_then_with_them(tmp_path, tiny_data):
+    """--affine-only-eras 1: era 1 trains without D_i (dp = 0, so L_deform is 0 and D_i's
+    weights stay as revive drew them), era 2 with them; the history says which."""
+    t = tiny_trainer(tmp_path, tiny_data, seed=0, affine_only_eras=1, dead_threshold=0.0)
+    deformer = lambda: {k: v.clone() for k, v in t.model.state_dict().items() if k.startswith("branches.deformer")}
+    for era in range(2):
+        t.start_era()
+        drawn = deformer()
+        losses = t.train_steps(t.era_tensors()[0], t.cfg.sample_resolution)
+        moved = [k for k, v in deformer().items() if not torch.equal(v, drawn[k])]
+        if era == 0:
+            assert t.model.use_deform is False and losses["deform"] == 0.0 and moved == []
+        else:
+            assert t.model.use_deform is True and losses["deform"] > 0.0 and moved
+        t.era += 1
+    assert TrainConfig().era_deform(0) is True  # 0 = D_i from the start, the paper
+    assert [TrainConfig(affine_only_eras=2).era_deform(e) for e in range(4)] == [False, False, True, True]
+    assert TrainConfig(deform=False).era_deform(5) is False
+    with pytest.raises(ValueError, match="--affine-only-eras"):
+        TrainConfig(affine_only_eras=-1).validate()
+
+
+def test_each_era_record_says_whether_it_trained_with_the_deformers(tmp_path, tiny_data):
+    (plain, _), (late, _) = two_eras_each(tmp_path, tiny_data, {
+        "plain": dict(), "late": dict(affine_only_eras=1)})
+    assert [r["deform"] for r in plain.history] == [True, True]
+    assert [r["deform"] for r in late.history] == [False, True]
+    assert late.history[0]["losses"]["deform"] == 0.0 < late.history[1]["losses"]["deform"]
+
+
 def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
     """The same run with and without a late gamma: era 1 bit-identical, era 2 not (its
     L_sparse weighs 1000x more), and each era's history says which gamma it trained with."""
