@@ -138,14 +138,23 @@ LATE_GAMMA = 0.01  # what --late-gamma-from-era alone turns on: 5x the default g
 # lamps level (0.826 against 0.817 over three seeds, one down by 0.056; session 42), so
 # they keep 16 shapes and 1,000 steps.
 HALF_BATCH, TWICE_THE_STEPS = 8, 2000
+# Lamps train their first three eras without the deformers D_i (not in the paper or the
+# release; since session 43): placed by A_i alone, a lamp's parts no longer fall into the
+# arc-lamp minimum as often, where the branch of the shades bends its template into the arc
+# lamps' arm. On an AMD EPYC in float32 it lifted the lamp's mean over seeds 0-5 on one
+# thread from 0.816 to 0.908, and the main job's over seeds 0-2 from 0.817 to 0.900, every
+# seed up (EXPERIMENTS.md, "The lamps' first eras without the deformers"). Not yet tried on
+# chairs or tables, nor with native bfloat16.
+LAMP_AFFINE_ONLY_ERAS = 3
 CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9,
                   inside_clamp_from_era=9),
     "table": dict(batch_size=HALF_BATCH, iters_per_era=TWICE_THE_STEPS),
+    "lamp": dict(affine_only_eras=LAMP_AFFINE_ONLY_ERAS),
 }
-NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # lamps, the paper's data
+NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # the paper's data
                             existence_temperature_from_era=0, inside_clamp_from_era=0,
-                            batch_size=16, iters_per_era=1000)
+                            batch_size=16, iters_per_era=1000, affine_only_eras=0)
 
 
 def category_settings(category: str | None) -> dict:
@@ -221,8 +230,10 @@ class TrainConfig:
     # Not in the paper or the release: the first `affine_only_eras` eras train without D_i
     # (dp = 0, the ablation's T), so that each part is placed by A_i alone before its
     # template can be bent into another part's shape; D_i joins from the next era on
-    # (TrainConfig.era_deform). A step without D_i costs about half. 0 = D_i from the start.
-    affine_only_eras: int = 0
+    # (TrainConfig.era_deform). A step without D_i costs about two thirds. 0 = D_i from the start.
+    # None (the default) = the toy category's choice, CATEGORY_SETTINGS: 3 for lamps, 0 for
+    # the rest and for the paper's data.
+    affine_only_eras: int | None = None
     # The ablation's base model B (Section 4.2; ablation.py): affine=False drops A_i
     # (p_i^local = p), template_latent=True conditions G_i on the shape's Z_i, G_i(p, Z_i).
     affine: bool = True  # use the affine transforms A_i (False = the ablation's B)

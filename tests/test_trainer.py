@@ -559,6 +559,13 @@ def test_affine_only_eras_train_without_the_deformers_then_with_them(tmp_path, t
             assert t.model.use_deform is True and losses["deform"] > 0.0 and moved
         t.era += 1
     assert TrainConfig().era_deform(0) is True  # 0 = D_i from the start, the paper
+    # the lamp's own choice (config.CATEGORY_SETTINGS): eras 1-3 without D_i; a value given wins
+    assert [TrainConfig(category="lamp").era_deform(e) for e in range(4)] == [False, False, False, True]
+    for other in [TrainConfig(), TrainConfig(category="table"), TrainConfig(category="lamp", data=__file__),
+                  config.parse_args(["--category", "lamp", "--affine-only-eras", "0"])[0]]:
+        assert other.affine_only_eras == 0
+    assert config.parse_args(["--category", "lamp"])[0].affine_only_eras == 3
+    assert config.parse_args(["--affine-only-eras", "2"])[0].affine_only_eras == 2
     assert [TrainConfig(affine_only_eras=2).era_deform(e) for e in range(4)] == [False, False, True, True]
     assert TrainConfig(deform=False).era_deform(5) is False
     with pytest.raises(ValueError, match="--affine-only-eras"):
