@@ -142,7 +142,7 @@ HALF_BATCH, TWICE_THE_STEPS = 8, 2000
 # release; since session 43): placed by A_i alone, a lamp's parts no longer fall into the
 # arc-lamp minimum as often, where the branch of the shades bends its template into the arc
 # lamps' arm. On an AMD EPYC in float32 it lifted the lamp's mean over seeds 0-5 on one
-# thread from 0.816 to 0.908, and the main job's over seeds 0-2 from 0.817 to 0.900, every
+# thread from 0.816 to 0.908, and the main job's over seeds 0-2 from 0.817 to 0.901, every
 # seed up (EXPERIMENTS.md, "The lamps' first eras without the deformers"). Not yet tried on
 # chairs or tables, nor with native bfloat16.
 LAMP_AFFINE_ONLY_ERAS = 3
@@ -479,7 +479,8 @@ class TrainConfig:
 # the field's default now: such runs trained in float32, with one gamma throughout, the
 # release's existence P_i (temperature 1) and the paper's squared error inside (no inside
 # clamp). (The template temperature's default, 0 = never, is already what older runs did.)
-# (batch_size and iters_per_era are in NO_CATEGORY_SETTINGS too, but every run saved them.)
+# Runs from before affine_only_eras trained with D_i from the first era (its 0); batch_size and
+# iters_per_era are in NO_CATEGORY_SETTINGS too, but every run saved them.
 BEFORE_FIELD_EXISTED = {"bf16": False, **NO_CATEGORY_SETTINGS}
 
 # `--paper`: the paper's settings (Section 3.4) and the release's loss details, for a GPU.

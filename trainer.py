@@ -344,8 +344,8 @@ class Trainer:
         # Every T_i of P_i: 1, or lower in the late eras (revive(i) below sets its branch's back
         # to 1; a revert restores the kept era's). T_G of every G_i likewise.
         model.encoder.existence_temperature.fill_(cfg.era_existence_temperature(self.era))
-        model.use_deform = cfg.era_deform(self.era)  # without D_i in the first affine_only_eras
         model.branches.template_temperature.fill_(cfg.era_template_temperature(self.era))
+        model.use_deform = cfg.era_deform(self.era)  # without D_i in the first affine_only_eras
         for i in revived:
             model.revive(i)
             self.ages[i] = 0
