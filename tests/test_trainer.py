@@ -580,6 +580,21 @@ def test_each_era_record_says_whether_it_trained_with_the_deformers(tmp_path, ti
     assert late.history[0]["losses"]["deform"] == 0.0 < late.history[1]["losses"]["deform"]
 
 
+def test_a_checkpoint_inside_the_affine_only_eras_loads_without_the_deformers(tmp_path, tiny_data):
+    """load_checkpoint (so evaluate.py) switches D_i as the run's last era had it: off after
+    era 1 of --affine-only-eras 2, on after era 3; the loaded model scores as the trainer's."""
+    from checkpoints import load_checkpoint
+    from evaluate import evaluate_model
+    t = tiny_trainer(tmp_path, tiny_data, seed=0, affine_only_eras=2, eras=1)
+    t.fit()
+    model, _, _ = load_checkpoint(os.path.join(t.dir, "checkpoint.pt"))
+    assert t.model.use_deform is False and model.use_deform is False
+    assert evaluate_model(model, tiny_data[1]) == evaluate_model(t.model, tiny_data[1])
+    t.cfg.eras = 3
+    t.fit()
+    assert load_checkpoint(os.path.join(t.dir, "checkpoint.pt"))[0].use_deform is True
+
+
 def test_late_gamma_changes_training_from_its_era_on_only(tmp_path, tiny_data):
     """The same run with and without a late gamma: era 1 bit-identical, era 2 not (its
     L_sparse weighs 1000x more), and each era's history says which gamma it trained with."""
