@@ -183,8 +183,9 @@ def load_checkpoint(path: str, device: str = "cpu") -> tuple[DAENet, TrainConfig
     model.load_state_dict(ckpt["model"])
     if not all(torch.isfinite(v).all() for v in model.state_dict().values()):
         raise ValueError(f"{path}: its weights are not all finite (NaN or inf)")
-    if "era" in ckpt:  # D_i on or off as in the run's last era, as the trainer scored it: a run
-        # stopped inside its affine_only_eras is scored without D_i ("era" counts finished eras)
+    # D_i on or off as in the run's last era, as the trainer scored it: a run stopped inside
+    # its affine_only_eras is scored (and drawn) without D_i. "era" counts the finished eras.
+    if "era" in ckpt:
         model.use_deform = cfg.era_deform(max(ckpt["era"] - 1, 0))
     return model, cfg, ckpt
 
