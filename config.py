@@ -143,8 +143,10 @@ HALF_BATCH, TWICE_THE_STEPS = 8, 2000
 # arc-lamp minimum as often, where the branch of the shades bends its template into the arc
 # lamps' arm. On an AMD EPYC in float32 it lifted the lamp's mean over seeds 0-5 on one
 # thread from 0.816 to 0.908, and the main job's over seeds 0-2 from 0.817 to 0.901, every
-# seed up (EXPERIMENTS.md, "The lamps' first eras without the deformers"). Not yet tried on
-# chairs or tables, nor with native bfloat16.
+# seed up (EXPERIMENTS.md, "The lamps' first eras without the deformers"). On chairs and
+# tables it lowered every seed tried (session 44: one thread, seeds 0-2, chair 0.827 against
+# 0.887, table 0.813 against 0.847), so they keep D_i from the start. Two or four eras
+# scored like three on lamps (0.895, 0.908 against 0.902). Not tried with native bfloat16.
 LAMP_AFFINE_ONLY_ERAS = 3
 CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9,
@@ -415,8 +417,8 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{option(name)} must be at least 1, got {getattr(self, name)}")
-        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era", "affine_only_eras",
-                     "late_gamma_from_era",
+        for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era",
+                     "affine_only_eras", "late_gamma_from_era",
                      "existence_temperature_from_era", "template_temperature_from_era",
                      "inside_clamp_from_era"]:
             if getattr(self, name) < 0:
