@@ -350,6 +350,15 @@ class TrainConfig:
     # judged. The last era gets no grace era (nothing follows it to judge), nor one whose
     # next era trains on another grid (fine_from_era: its IoU would not compare).
     revive_grace: bool = False
+    # Not in the paper or the release: a revert restores the branches' ages with their
+    # weights (Trainer.kept_ages, which age by one each era like the ages do). The release
+    # leaves a reverted revive's age at 0, so the rotation moves on to the next oldest branch
+    # and the branch whose revive failed keeps its old weights for another N eras; with this
+    # the same branch is revived again next era, from a fresh draw. The paper's age is how
+    # long a branch's weights have lived, and after a revert its old weights are back. Off:
+    # on six table seeds +0.017, short of the +0.02 asked, and a revive that keeps failing
+    # locks the rotation on its branch (EXPERIMENTS.md, "Ages restored on a revert").
+    revert_ages: bool = False
     iou_points_per_shape: int = 2048  # points per shape for the era-end IoU and existence rates
     # --- run ---
     seed: int = 0  # seed of the weights and of the batch order

@@ -244,6 +244,7 @@ class Trainer:
         self.kept_iou_resolution = cfg.sample_resolution  # the grid whose points kept_iou is of
         self.rescored_kept_iou = None  # the kept IoU measured again on a new grid, for the era's record
         self.ages = [0] * cfg.branches
+        self.kept_ages = [0] * cfg.branches  # the ages of the kept weights (TrainConfig.revert_ages)
         self.history: list[dict] = []
         self.era, self.step = 0, 0
         self.kept_iou: float | None = None
@@ -260,7 +261,8 @@ class Trainer:
     def state(self) -> dict:
         on_gpu = self.cfg.device.startswith("cuda")
         return {"model": self.kept_state, "config": asdict(self.cfg), "era": self.era,
-                "step": self.step, "ages": self.ages, "kept_iou": self.kept_iou,
+                "step": self.step, "ages": self.ages, "kept_ages": self.kept_ages,
+                "kept_iou": self.kept_iou,
                 "kept_iou_resolution": self.kept_iou_resolution,
                 "existence_rate": self.existence_rate, "history": self.history,
                 # in a grace era's checkpoint: the judged era's own weights, which train on
@@ -276,6 +278,7 @@ class Trainer:
         self.model.load_state_dict(model.state_dict())
         self.kept_state = {k: v.clone() for k, v in self.model.state_dict().items()}
         self.era, self.step, self.ages = ckpt["era"], ckpt["step"], list(ckpt["ages"])
+        self.kept_ages = list(ckpt.get("kept_ages", self.ages))  # older checkpoints: the ages
         self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"].cpu()
         self.kept_iou_resolution = ckpt.get("kept_iou_resolution", self.cfg.sample_resolution)
         self.history = ckpt["history"]
@@ -337,6 +340,7 @@ class Trainer:
         granted to). Returns (revived, dead)."""
         cfg, model = self.cfg, self.model
         self.ages = [a + 1 for a in self.ages]
+        self.kept_ages = [a + 1 for a in self.kept_ages]  # the kept weights age too
         revived, dead = [], []  # without R the first era simply starts from the initial weights
         if cfg.revive and not self.on_grace:
             revived, dead = branches_to_revive(self.ages, self.existence_rate, self.era == 0,
@@ -405,8 +409,11 @@ class Trainer:
         if decision == "keep":
             self.kept_iou, self.existence_rate = iou, rate
             self.kept_state = {k: v.clone() for k, v in model.state_dict().items()}
+            self.kept_ages = list(self.ages)
         elif decision == "revert":  # load the weights of the last kept era (ages are not rolled
             model.load_state_dict(self.kept_state)  # back, as the release), undoing a grace era too
+            if cfg.revert_ages:  # ... unless they are: the revived branches' old weights are back
+                self.ages = list(self.kept_ages)
         # "grace": these weights train on in the next era, which is judged instead
         return iou, rate, decision
 

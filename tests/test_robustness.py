@@ -348,6 +348,25 @@ def test_a_run_resumed_in_its_grace_era_ends_bit_identical(tmp_path, data, monke
     assert without_times(straight.history) == without_times(resumed.history)
 
 
+def test_a_run_resumed_in_a_grace_era_with_revert_ages_ends_bit_identical(tmp_path, data, monkeypatch):
+    # in a grace era's checkpoint the ages (the revived branch's 0) differ from the kept
+    # weights' ages (kept_ages), which the revert after the grace era restores: the resumed
+    # run must revive the same branch again as the uninterrupted run does
+    kw = dict(eras=4, iters_per_era=3, revive_grace=True, revert_ages=True)
+    scripted_keep_rule(monkeypatch, [True, False, False, True])  # keep, grace, revert, keep
+    straight = fit(tmp_path / "straight", data, **kw)
+    assert [r["decision"] for r in straight.history] == ["keep", "grace", "revert", "keep"]
+    assert set(straight.history[1]["revived"]) <= set(straight.history[3]["revived"])  # again
+    scripted_keep_rule(monkeypatch, [True, False])
+    stopped_after(tmp_path / "resumed", data, 2, **kw)  # its checkpoint: in the grace era
+    scripted_keep_rule(monkeypatch, [False, True])
+    resumed = Trainer(TrainConfig(**{**TINY, **kw}, out=str(tmp_path / "resumed")), *data)
+    resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))
+    resumed.fit()
+    assert_same_weights(straight.model.state_dict(), resumed.model.state_dict())
+    assert without_times(straight.history) == without_times(resumed.history)
+
+
 def test_a_run_that_ends_before_its_grace_era_scores_the_kept_weights(tmp_path, data, monkeypatch,
                                                                       capsys):
     kw = dict(eras=4, iters_per_era=3, revive_grace=True)

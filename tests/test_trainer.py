@@ -99,6 +99,26 @@ def test_without_revive_grace_an_era_is_reverted_at_once(tmp_path, tiny_data):
     assert t.history[1]["decision"] == "revert" and not t.on_grace
 
 
+@pytest.mark.parametrize("revert_ages, revived_in_era_2", [(False, [1]), (True, [0])])
+def test_revert_ages_revives_a_reverted_revive_again(tmp_path, tiny_data, monkeypatch,
+                                                      revert_ages, revived_in_era_2):
+    # 4 branches, none dead (threshold 0); the keep rule answers keep, revert, keep, keep.
+    # era 0: all revived, ages 0 0 0 0.  era 1: all age to 1, the oldest (lowest index) is
+    # branch 0: ages 0 1 1 1; reverted.  The release leaves them: era 2 ages to 1 2 2 2 and
+    # revives branch 1.  With revert_ages they go back to the kept weights' 1 1 1 1: era 2
+    # ages to 2 2 2 2 and revives branch 0 again (0 2 2 2), so era 3 revives branch 1.
+    answers = iter([True, False, True, True])
+    monkeypatch.setattr(trainer, "keep_era", lambda iou, kept_iou, tolerance: next(answers))
+    t = tiny_trainer(tmp_path, tiny_data, eras=4, dead_threshold=0.0, revert_ages=revert_ages)
+    for _ in range(4):
+        t.run_era()
+    assert [r["decision"] for r in t.history] == ["keep", "revert", "keep", "keep"]
+    assert t.history[1]["revived"] == [0]
+    assert t.history[1]["ages"] == ([1, 1, 1, 1] if revert_ages else [0, 1, 1, 1])
+    assert t.history[2]["revived"] == revived_in_era_2
+    assert t.history[3]["ages"] == ([1, 0, 3, 3] if revert_ages else [2, 1, 0, 3])
+
+
 def test_era_learning_rate_falls_on_a_half_cosine_to_the_floor():
     lr = trainer.era_learning_rate
     assert lr(0, 5, 1e-3, 0.1) == pytest.approx(1e-3)  # the era's first step: lr
