@@ -38,7 +38,7 @@ import torch
 
 from branches import RELEASE_TEMPLATE_TEMPERATURE
 from encoder import RELEASE_EXISTENCE_TEMPERATURE
-from losses import ALPHA, BETA, SUM_WEIGHT
+from losses import ALPHA, BETA, SPARSITY_FORMS, SUM_WEIGHT
 from toy_data import CATEGORIES, CELL_RULES, DEFAULT_CATEGORY
 
 # CPU flags (Linux's /proc/cpuinfo names) of native bfloat16 arithmetic: with either, oneDNN
@@ -253,6 +253,12 @@ class TrainConfig:
     # for chairs, off for the rest and for the paper's data.
     late_gamma_from_era: int | None = None
     late_gamma: float | None = None  # the late eras' gamma; None = the category's (else LATE_GAMMA)
+    # L_sparse's form (losses.sparsity_loss): "paper" = Eq. 5, -E_i (1 - E_V P_i)^2, concave,
+    # so a branch on more shapes pays less for each; "linear" (not in the paper or the
+    # release) = E_i E_V P_i, the same cost for every existence, so one branch drawing a
+    # rare part of one structure and a common part of another (the shelf branch on the
+    # pedestal's foot) gains nothing from L_sparse. A trial (EXPERIMENTS.md, What was tried).
+    sparsity: str = "paper"
     # Not in the paper or the release: from era `existence_temperature_from_era` on (1-based;
     # 0 = never) P_i = sigmoid((logit - 8) / T) with T = `existence_temperature` instead of 1
     # (encoder.RELEASE_EXISTENCE_TEMPERATURE), so the last eras train, and the scores label,
@@ -468,6 +474,8 @@ class TrainConfig:
                 raise ValueError(f"{option(name)}: no such file {getattr(self, name)}")
         if self.test_data and not self.data:
             raise ValueError("--test-data goes with --data (the toy data brings its own test split)")
+        if self.sparsity not in SPARSITY_FORMS:
+            raise ValueError(f"{option('sparsity')} must be one of {list(SPARSITY_FORMS)}, got {self.sparsity!r}")
         if self.toy_cells not in CELL_RULES:
             raise ValueError(f"{option('toy_cells')} must be one of {list(CELL_RULES)}, got {self.toy_cells!r}")
         if not self.data and self.category not in CATEGORIES:

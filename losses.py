@@ -25,6 +25,11 @@ category settings turn it on for its last eras, `config.py`'s `inside_clamp_from
   whose template tops out higher no longer explains it at less loss (EXPERIMENTS.md, "Which side
   of a boundary the shared cells go to").
 
+And one more of neither, off by default and in no category's settings (a trial):
+
+- `sparsity_loss(..., "linear")`: E_i E_V P_i instead of Eq. 5's concave form, so that a
+  branch that exists on more shapes no longer pays less for each of them.
+
 Shape legend: B shapes, N branches, P points.
 """
 from __future__ import annotations
@@ -39,6 +44,8 @@ PAPER_GAMMAS = (0.02, 0.01, 0.002, 0.001)
 # Eq. 6 has no weight on L_recon^sum, i.e. 1. The ablation's B_M (Section 4.2, "only
 # L_recon^max") sets it to 0, as B_S ("only L_recon^sum") sets alpha to 0.
 SUM_WEIGHT = 1.0
+# L_sparse's forms (sparsity_loss): Eq. 5 as the paper has it, or a linear one (an option).
+SPARSITY_FORMS = ("paper", "linear")
 RELEASE_OUTSIDE_CLAMP = 0.1  # NOTE(official code): the release's floor for outside points
 RELEASE_WARMUP_START = 0.001  # NOTE(official code): regularisers start each era at 0.001x
 RELEASE_WARMUP_STAGES = 10  # NOTE(official code): ...and step up over the era's 10 epochs
@@ -97,10 +104,19 @@ def affine_loss(affine_offset: torch.Tensor) -> torch.Tensor:
     return (affine_offset ** 2).mean()
 
 
-def sparsity_loss(existence: torch.Tensor) -> torch.Tensor:
-    """existence P_i: (B, N) for the B shapes of the mini-batch S."""
+def sparsity_loss(existence: torch.Tensor, form: str = "paper") -> torch.Tensor:
+    """existence P_i: (B, N) for the B shapes of the mini-batch S. `form`: "paper" (Eq. 5)
+    or "linear" (not in the paper or the release: `config.py`'s `sparsity`)."""
     fraction = existence.mean(dim=0)  # E_{V in S} P_i^V, what fraction of S has part i, (N,)
+    if form == "linear":
+        # E_i E_{V in S} P_i^V: every existence costs the same, however common its part.
+        # Its gradient, 1 per unit of fraction, is Eq. 5's where a part is on half the shapes.
+        return fraction.mean()
+    if form != "paper":
+        raise ValueError(f"sparsity form must be one of {list(SPARSITY_FORMS)}, got {form!r}")
     # Eq. (5): L_sparse = - E_i (1 - E_{V in S} P_i^V)^2
+    # Concave in the fraction: its gradient 2 (1 - fraction) is 2 for a rare part and 0 for
+    # a part of every shape, "effectively making uncommon parts disappear" (Section 3.2).
     return -((1.0 - fraction) ** 2).mean()
 
 
@@ -119,7 +135,8 @@ def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
                alpha: float = ALPHA, beta: float = BETA, outside_clamp: float | None = None,
                inside_clamp: float | None = None, deform_weight: torch.Tensor | None = None,
                regulariser_scale: float = 1.0, sum_weight: float = SUM_WEIGHT,
-               affine_offset: torch.Tensor | None = None, affine_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+               affine_offset: torch.Tensor | None = None, affine_weight: float = 0.0,
+               sparsity: str = "paper") -> tuple[torch.Tensor, dict[str, float]]:
     """Eq. 6 and its terms (as floats, for logging).
 
     `regulariser_scale` multiplies beta and gamma (1 = the paper; `era_warmup_weight` gives
@@ -127,13 +144,14 @@ def total_loss(o_sum: torch.Tensor, o_max: torch.Tensor, target: torch.Tensor,
     B_M). All terms are still computed and logged whatever their weight; `affine_offset`
     (A_i - [I | 0], none in a model without A_i) adds the release's `affine_loss` term,
     weighted by `affine_weight` (0 = the paper) and scaled like beta and gamma.
-    `outside_clamp` and `inside_clamp` (None = the paper) change both reconstruction terms.
+    `outside_clamp` and `inside_clamp` (None = the paper) change both reconstruction terms;
+    `sparsity` is L_sparse's form (`sparsity_loss`; "paper" = Eq. 5).
     """
     terms = {
         "recon_sum": recon_sum_loss(o_sum, target, outside_clamp, inside_clamp),
         "recon_max": recon_max_loss(o_max, target, outside_clamp, inside_clamp),
         "deform": deform_loss(offsets, deform_weight),
-        "sparse": sparsity_loss(existence),
+        "sparse": sparsity_loss(existence, sparsity),
     }
     # Eq. (6): L = L_recon^sum + alpha L_recon^max + beta L_deform + gamma L_sparse
     # (L_recon^sum weighted by sum_weight, 1 in Eq. 6, so B_M can switch it off)

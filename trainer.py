@@ -216,7 +216,7 @@ def era_loss(cfg: TrainConfig, era: int, out, target: torch.Tensor, regulariser_
         inside_clamp=cfg.era_inside_clamp(era),  # None (the paper), or c in the late eras
         deform_weight=out.template_occupancy if cfg.mask_offsets else None,
         regulariser_scale=regulariser_scale, sum_weight=cfg.sum_weight,
-        affine_offset=out.affine_offset, affine_weight=cfg.affine_weight)
+        affine_offset=out.affine_offset, affine_weight=cfg.affine_weight, sparsity=cfg.sparsity)
 
 
 class Interrupted(KeyboardInterrupt):

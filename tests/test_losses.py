@@ -76,6 +76,26 @@ def test_sparsity_pushes_rare_parts_harder():
     assert g[0].item() == pytest.approx(0.05) and g[1].item() == pytest.approx(0.45)
 
 
+def test_linear_sparsity_charges_every_existence_alike():
+    # Not Eq. 5 (an option, `--sparsity linear`): E_i E_V P_i. On the hand-made matrix above
+    # the fractions are .5 and .25, so (0.5 + 0.25) / 2 = 0.375
+    assert sparsity_loss(t([[1.0, 0.0], [0.0, 0.5]]), "linear").item() == pytest.approx(0.375)
+    existence = t([[0.9, 0.1], [0.9, 0.1]]).requires_grad_()
+    sparsity_loss(existence, "linear").backward()
+    # d/dP of m/2 averaged over B=2: 1/4 for the common part and the rare one alike, which is
+    # Eq. 5's gradient where a part is on half the shapes ((1 - 0.5)/2 = 0.25, the test above)
+    assert existence.grad[0].tolist() == pytest.approx([0.25, 0.25])
+    with pytest.raises(ValueError, match="sparsity form"):
+        sparsity_loss(existence, "square")
+
+
+def test_total_loss_passes_the_sparsity_form_on():
+    o, target, offsets = t([[1.0]]), t([[1]]), t([[[[0.0, 0, 0]]]])
+    _, paper = total_loss(o, o, target, offsets, t([[0.5]]), gamma=0.02)
+    _, linear = total_loss(o, o, target, offsets, t([[0.5]]), gamma=0.02, sparsity="linear")
+    assert paper["sparse"] == pytest.approx(-0.25) and linear["sparse"] == pytest.approx(0.5)
+
+
 def test_total_loss_weights_alpha_beta_gamma():
     o_sum, o_max, target = t([[0.5, 1.5]]), t([[0.5, 1.0]]), t([[1, 1]])
     offsets = t([[[[0.1, 0, 0], [0, 0, 0]]]])  # (1, 1, 2, 3): mean sq norm = 0.005

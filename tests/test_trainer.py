@@ -363,6 +363,7 @@ def test_evaluate_cli_rejects_missing_and_broken_checkpoints(tmp_path, capsys):
     (["--branches", "0"], "branches"),
     (["--category", "spaceship"], "unknown toy category"),
     (["--toy-cells", "mean"], "--toy-cells must be one of ['max', 'centre', 'fraction', 'grown']"),
+    (["--sparsity", "square"], "--sparsity must be one of ['paper', 'linear']"),
     (["--era-lr-floor", "1.5"], "--era-lr-floor must be in (0, 1]"),
     (["--weight-average", "1"], "--weight-average must be in [0, 1)"),
     (["--weight-average", "-0.5"], "--weight-average must be in [0, 1)"),
