@@ -257,7 +257,8 @@ class TrainConfig:
     # so a branch on more shapes pays less for each; "linear" (not in the paper or the
     # release) = E_i E_V P_i, the same cost for every existence, so one branch drawing a
     # rare part of one structure and a common part of another (the shelf branch on the
-    # pedestal's foot) gains nothing from L_sparse. A trial (EXPERIMENTS.md, What was tried).
+    # pedestal's foot) gains nothing from L_sparse. Screened on every category in session 54
+    # and not adopted: it left those minima in place (EXPERIMENTS.md, "A linear `L_sparse`").
     sparsity: str = "paper"
     # Not in the paper or the release: from era `existence_temperature_from_era` on (1-based;
     # 0 = never) P_i = sigmoid((logit - 8) / T) with T = `existence_temperature` instead of 1

@@ -28,7 +28,8 @@ category settings turn it on for its last eras, `config.py`'s `inside_clamp_from
 And one more of neither, off by default and in no category's settings (a trial):
 
 - `sparsity_loss(..., "linear")`: E_i E_V P_i instead of Eq. 5's concave form, so that a
-  branch that exists on more shapes no longer pays less for each of them.
+  branch that exists on more shapes no longer pays less for each of them (not adopted:
+  EXPERIMENTS.md, "A linear `L_sparse`").
 
 Shape legend: B shapes, N branches, P points.
 """
