@@ -146,7 +146,9 @@ HALF_BATCH, TWICE_THE_STEPS = 8, 2000
 # seed up (EXPERIMENTS.md, "The lamps' first eras without the deformers"). On chairs and
 # tables it lowered every seed tried (session 44: one thread, seeds 0-2, chair 0.827 against
 # 0.887, table 0.813 against 0.847), so they keep D_i from the start. Two or four eras
-# scored like three on lamps (0.895, 0.908 against 0.902). Not tried with native bfloat16.
+# scored like three on lamps (0.895, 0.908 against 0.902). With native bfloat16, as the main
+# job (session 55): four eras 0.890 against 0.884 on seeds 0-2 (under the +0.02 asked), five
+# 0.895 against 0.879 over seeds 0-7 but seed 4 down by 0.063, so three stays.
 LAMP_AFFINE_ONLY_ERAS = 3
 CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9,
@@ -221,7 +223,9 @@ class TrainConfig:
     # --- network ---
     # N; paper: 16 (8 for categories with few parts). 12 segments the toy chairs and tables
     # clearly better than 8 within the time budget (EXPERIMENTS.md, "What was tried"); 16
-    # is slower per step and was not better after as many steps.
+    # is slower per step and was not better after as many steps. Nor are fewer better on
+    # the categories with fewer parts (session 55, bfloat16 main job): lamp N = 8 seed 0
+    # 0.733 against 0.849, table N = 10 seeds 0-2 0.821 against 0.817 with two seeds down.
     branches: int = 12
     hidden: int = 32  # hidden width of D_i and G_i; paper release: 64
     # ef, the encoder's first channel count; paper release: 16. 16 since session 7 (8 before):
