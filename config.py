@@ -148,8 +148,9 @@ HALF_BATCH, TWICE_THE_STEPS = 8, 2000
 # 0.887, table 0.813 against 0.847), so they keep D_i from the start. Two or four eras
 # scored like three on lamps (0.895, 0.908 against 0.902). With native bfloat16, as the main
 # job (session 55): four eras 0.890 against 0.884 on seeds 0-2 (under the +0.02 asked), five
-# 0.900 against 0.885 over seeds 0-10 but seed 4 down by 0.063 (a candidate for a trial on
-# more fresh seeds), so three stays.
+# 0.900 against 0.885 over seeds 0-10 but seed 4 down by 0.063; on six fresh seeds
+# (session 56) five lost by 0.034 (seed 15 by 0.121; seventeen seeds 0.889 against 0.891),
+# falling into a minimum of its own (a shade branch on the arc lamps' pole), so three stays.
 LAMP_AFFINE_ONLY_ERAS = 3
 CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9,
