@@ -233,6 +233,10 @@ class TrainConfig:
     # ef, the encoder's first channel count; paper release: 16. 16 since session 7 (8 before):
     # it lifted every chair seed by 0.02-0.05 and made a run about 15% longer (EXPERIMENTS.md,
     # "Results in detail"); the encoder is a small part of a step, the N branch MLPs the rest.
+    # 32 as the bfloat16 main job (session 57): chairs 0.865 against 0.889 on seeds 0-2
+    # (seed 1 down by 0.054); lamps 0.898 against 0.884 on seeds 0-2, but a fresh seed down
+    # by 0.074 and runs up to 9.5 minutes. So 16 stays (EXPERIMENTS.md, "The encoder twice as
+    # wide, for chairs and lamps").
     encoder_width: int = 16
     deform: bool = True  # use the deformers D_i (False = the ablation's affine-only T)
     # Not in the paper or the release: the first `affine_only_eras` eras train without D_i
