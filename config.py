@@ -281,7 +281,7 @@ class TrainConfig:
     # None (the default) = the toy category's choice, CATEGORY_SETTINGS: from era 9 on for
     # chairs, never for the rest and for the paper's data (tables from era 9 as the bfloat16
     # main job, session 56: +0.014 over seeds 0-2, under the +0.02 its screen asked; session
-    # 57's fresh seeds 12-14: +0.011, a six-seed trial still missing seeds 15-17).
+    # 57's fresh seeds 12-16: +0.020, a six-seed trial still missing seed 17).
     existence_temperature_from_era: int | None = None
     existence_temperature: float = 0.25  # T of those eras; 0.25 maps P_i = 0.1 to 1.5e-4, 0.9 to 0.9998
     # Not in the paper or the release: from era `template_temperature_from_era` on (1-based;
