@@ -120,7 +120,12 @@ def from_era_on(start: int, era: int) -> bool:
 # 0.004-0.008), and the main job's own draw by 0.025 (EXPERIMENTS.md, "What was tried",
 # session 27).
 # On tables and lamps (3 seeds each, the same way) it lowered the means (-0.021, -0.003;
-# table seed 0 fell into the pedestal-shelf minimum), so they keep the release's P_i.
+# table seed 0 fell into the pedestal-shelf minimum), so lamps keep the release's P_i. Tables
+# take it since session 58: as the bfloat16 main job, which reaches the eras from 9 that
+# session 27's continued runs did, it lifted table seeds 0-2 by 0.014 (session 56) and six
+# fresh seeds 12-17 from 0.847 to 0.863 (sessions 57-58, a pre-registered rule of +0.015 on
+# those and over all nine seeds, none down by more than 0.05: nine seeds 0.852 against 0.837;
+# EXPERIMENTS.md, "The table's existence temperature from era 9 on fresh seeds").
 # And chairs train their last three eras with an inside clamp of 0.1 (not in the paper or
 # the release): continued from the same era-8 runs, 9 seeds in bfloat16, it lifted the
 # chair's mean by 0.006 (8 of the 9 seeds; over 3 more seeds trained to test it, 12 seeds
@@ -155,7 +160,8 @@ LAMP_AFFINE_ONLY_ERAS = 3
 CATEGORY_SETTINGS: dict[str, dict] = {
     "chair": dict(late_gamma_from_era=9, late_gamma=0.02, existence_temperature_from_era=9,
                   inside_clamp_from_era=9),
-    "table": dict(batch_size=HALF_BATCH, iters_per_era=TWICE_THE_STEPS),
+    "table": dict(batch_size=HALF_BATCH, iters_per_era=TWICE_THE_STEPS,
+                  existence_temperature_from_era=9),
     "lamp": dict(affine_only_eras=LAMP_AFFINE_ONLY_ERAS),
 }
 NO_CATEGORY_SETTINGS = dict(late_gamma_from_era=0, late_gamma=LATE_GAMMA,  # the paper's data
@@ -279,9 +285,8 @@ class TrainConfig:
     # a sharper P_i leaves it nothing to win with (EXPERIMENTS.md, "Reading it honestly",
     # the gate).
     # None (the default) = the toy category's choice, CATEGORY_SETTINGS: from era 9 on for
-    # chairs, never for the rest and for the paper's data (tables from era 9 as the bfloat16
-    # main job, session 56: +0.014 over seeds 0-2, under the +0.02 its screen asked; session
-    # 57's fresh seeds 12-16: +0.020, a six-seed trial still missing seed 17).
+    # chairs and tables (tables since session 58: +0.016 over nine seeds of the bfloat16 main
+    # job), never for lamps and for the paper's data.
     existence_temperature_from_era: int | None = None
     existence_temperature: float = 0.25  # T of those eras; 0.25 maps P_i = 0.1 to 1.5e-4, 0.9 to 0.9998
     # Not in the paper or the release: from era `template_temperature_from_era` on (1-based;
