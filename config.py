@@ -286,7 +286,7 @@ class TrainConfig:
     # the gate).
     # None (the default) = the toy category's choice, CATEGORY_SETTINGS: from era 9 on for
     # chairs and tables (tables since session 58: +0.016 over nine seeds of the bfloat16 main
-    # job), never for lamps and for the paper's data.
+    # job), never for lamps (session 58's main job on seeds 0-2: -0.001) and the paper's data.
     existence_temperature_from_era: int | None = None
     existence_temperature: float = 0.25  # T of those eras; 0.25 maps P_i = 0.1 to 1.5e-4, 0.9 to 0.9998
     # Not in the paper or the release: from era `template_temperature_from_era` on (1-based;
