@@ -121,11 +121,12 @@ def from_era_on(start: int, era: int) -> bool:
 # session 27).
 # On tables and lamps (3 seeds each, the same way) it lowered the means (-0.021, -0.003;
 # table seed 0 fell into the pedestal-shelf minimum), so lamps keep the release's P_i. Tables
-# take it since session 58: as the bfloat16 main job, which reaches the eras from 9 that
-# session 27's continued runs did, it lifted table seeds 0-2 by 0.014 (session 56) and six
-# fresh seeds 12-17 from 0.847 to 0.863 (sessions 57-58, a pre-registered rule of +0.015 on
-# those and over all nine seeds, none down by more than 0.05: nine seeds 0.852 against 0.837;
-# EXPERIMENTS.md, "The table's existence temperature from era 9 on fresh seeds").
+# take it since session 58: as the bfloat16 main job on today's half-batch tables (session
+# 27's pilot was continued runs with the old full batch) it lifted table seeds 0-2 by 0.014
+# (session 56) and six fresh seeds 12-17 from 0.847 to 0.863 (sessions 57-58, a
+# pre-registered rule of +0.015 on those and over all nine seeds, none down by more than
+# 0.05: nine seeds 0.852 against 0.837; with seeds 9-11, twelve seeds +0.021; EXPERIMENTS.md,
+# "The table's existence temperature from era 9 on fresh seeds").
 # And chairs train their last three eras with an inside clamp of 0.1 (not in the paper or
 # the release): continued from the same era-8 runs, 9 seeds in bfloat16, it lifted the
 # chair's mean by 0.006 (8 of the 9 seeds; over 3 more seeds trained to test it, 12 seeds
