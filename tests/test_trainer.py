@@ -646,19 +646,19 @@ def test_each_toy_category_chooses_its_own_existence_temperature():
     on; the lamp and the paper's data keep the release's T = 1; a value given always wins."""
     def temperatures(cfg):
         return [cfg.era_existence_temperature(e) for e in (0, 7, 8, 10)]  # eras 1, 8, 9 and 11
-    chair = [1.0, 1.0, 0.25, 0.25]
-    assert temperatures(TrainConfig()) == temperatures(TrainConfig(category="chair")) == chair
-    assert temperatures(TrainConfig(category="table")) == chair
+    from_era_9 = [1.0, 1.0, 0.25, 0.25]
+    assert temperatures(TrainConfig()) == temperatures(TrainConfig(category="chair")) == from_era_9
+    assert temperatures(TrainConfig(category="table")) == from_era_9
     for other in [TrainConfig(category="lamp"),
                   TrainConfig(data=__file__)]:  # data: the paper's files, whatever the category
         assert other.existence_temperature_from_era == 0
         assert temperatures(other) == [1.0] * 4
     assert temperatures(TrainConfig(existence_temperature_from_era=0)) == [1.0] * 4
     assert temperatures(TrainConfig(category="table", existence_temperature_from_era=0)) == [1.0] * 4
-    assert temperatures(TrainConfig(category="lamp", existence_temperature_from_era=9)) == chair
+    assert temperatures(TrainConfig(category="lamp", existence_temperature_from_era=9)) == from_era_9
     # the command line: the same choices, and an option given wins over the category's
-    assert temperatures(config.parse_args([])[0]) == chair
-    assert temperatures(config.parse_args(["--category", "table"])[0]) == chair
+    assert temperatures(config.parse_args([])[0]) == from_era_9
+    assert temperatures(config.parse_args(["--category", "table"])[0]) == from_era_9
     assert temperatures(config.parse_args(["--category", "lamp"])[0]) == [1.0] * 4
     assert temperatures(config.parse_args(["--existence-temperature-from-era", "0"])[0]) == [1.0] * 4
     assert temperatures(config.parse_args(["--existence-temperature", "0.5"])[0]) == [1.0, 1.0, 0.5, 0.5]
