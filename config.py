@@ -353,6 +353,15 @@ class TrainConfig:
     # settled weights, which is what its keep/revert IoU judges. 0.1 trained chairs worse
     # and tables no better (EXPERIMENTS.md, "What was tried").
     era_lr_floor: float = 1.0
+    # Not in the paper or the release: the first `era_lr_warmup` steps of every era ramp the
+    # learning rate linearly from lr / W to lr (W = this; 0 = off, the release's constant lr;
+    # trainer.era_learning_rate). Each era starts a fresh Adam (OFFICIAL_NOTES.md), whose
+    # first steps move every weight by about lr in the sign of its gradient, since its moment
+    # estimates hold one gradient: some four times the steady step of a weight whose gradient
+    # is mostly noise (an average over 1 / (1 - beta1) = 10 steps). The ramp takes that kick
+    # off the parts the era did not revive (and slows the revived ones' first steps too).
+    # Screened in session 59 (EXPERIMENTS.md, "What was tried").
+    era_lr_warmup: int = 0
     # Not in the paper or the release: with a decay d > 0, an era ends on the exponential
     # moving average of its weights (trainer.WeightAverage: a <- d a + (1 - d) w after every
     # step) instead of on its last step's weights; keep-or-revert judges that average and the
@@ -454,7 +463,7 @@ class TrainConfig:
         for name in ["seed", "data_seed", "log_every", "threads", "fine_from_era",
                      "affine_only_eras", "late_gamma_from_era",
                      "existence_temperature_from_era", "template_temperature_from_era",
-                     "inside_clamp_from_era"]:
+                     "inside_clamp_from_era", "era_lr_warmup"]:
             if getattr(self, name) < 0:
                 raise ValueError(f"{option(name)} must be >= 0, got {getattr(self, name)}")
         for name in ["gamma", "late_gamma", "alpha", "beta", "sum_weight", "affine_weight"]:

@@ -163,14 +163,18 @@ def new_optimizer(model: DAENet, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
 
 
-def era_learning_rate(step_in_era: int, era_length: int, lr: float, floor: float) -> float:
+def era_learning_rate(step_in_era: int, era_length: int, lr: float, floor: float,
+                      warmup: int = 0) -> float:
     """The learning rate of step k (0-based) of an era of M steps, on a half cosine from lr
-    at k = 0 to floor * lr at k = M - 1 (TrainConfig.era_lr_floor; floor 1 = constant lr).
+    at k = 0 to floor * lr at k = M - 1 (TrainConfig.era_lr_floor; floor 1 = constant lr),
+    times a linear ramp over the era's first W = `warmup` steps (TrainConfig.era_lr_warmup;
+    W = 0: none).
 
-        lr_k = lr * (floor + (1 - floor) * (1 + cos(pi * k / (M - 1))) / 2)
+        lr_k = lr * (floor + (1 - floor) * (1 + cos(pi * k / (M - 1))) / 2) * min(1, (k + 1) / W)
     """
     progress = step_in_era / max(era_length - 1, 1)
-    return lr * (floor + (1.0 - floor) * (1.0 + math.cos(math.pi * progress)) / 2.0)
+    ramp = min(1.0, (step_in_era + 1) / warmup) if warmup else 1.0
+    return lr * (floor + (1.0 - floor) * (1.0 + math.cos(math.pi * progress)) / 2.0) * ramp
 
 
 class WeightAverage:
@@ -377,9 +381,10 @@ class Trainer:
             optimizer.zero_grad(set_to_none=True)
             with step_products(cfg):  # the backward pass's products too (precision.py)
                 loss.backward()
-            if cfg.era_lr_floor != 1.0:
+            if cfg.era_lr_floor != 1.0 or cfg.era_lr_warmup:
                 for group in optimizer.param_groups:
-                    group["lr"] = era_learning_rate(k, cfg.iters_per_era, cfg.lr, cfg.era_lr_floor)
+                    group["lr"] = era_learning_rate(k, cfg.iters_per_era, cfg.lr, cfg.era_lr_floor,
+                                                    cfg.era_lr_warmup)
             optimizer.step()
             if average is not None:
                 average.update()

@@ -128,6 +128,15 @@ def test_era_learning_rate_falls_on_a_half_cosine_to_the_floor():
     assert all(lr(k, 5, 1e-3, 1.0) == pytest.approx(1e-3) for k in range(5))  # floor 1: constant
 
 
+def test_era_learning_rate_ramps_up_over_the_warmup_steps():
+    lr = trainer.era_learning_rate
+    # W = 4, constant lr 1: (k + 1) / 4 for k = 0..3, then 1
+    assert [lr(k, 10, 1.0, 1.0, 4) for k in range(6)] == pytest.approx([0.25, 0.5, 0.75, 1.0, 1.0, 1.0])
+    # with the half cosine of M = 3 steps to the floor 0.5: (1, 0.75, 0.5) times (1/2, 1, 1)
+    assert [lr(k, 3, 1.0, 0.5, 2) for k in range(3)] == pytest.approx([0.5, 0.75, 0.5])
+    assert lr(0, 3, 1.0, 1.0, 0) == 1.0  # W = 0: no ramp
+
+
 def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_keeps_it_constant(
         tmp_path, tiny_data, monkeypatch):
     seen, original = [], torch.optim.Adam.step
@@ -137,9 +146,13 @@ def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_keeps_it_consta
     monkeypatch.setattr(torch.optim.Adam, "step", spy)
     tiny_trainer(tmp_path / "a", tiny_data, iters_per_era=3, era_lr_floor=0.5).run_era()
     tiny_trainer(tmp_path / "b", tiny_data, iters_per_era=3).run_era()
-    assert seen[:3] == pytest.approx([1e-3, 0.75e-3, 0.5e-3]) and seen[3:] == pytest.approx([1e-3] * 3)
+    tiny_trainer(tmp_path / "c", tiny_data, iters_per_era=3, era_lr_warmup=2).run_era()
+    assert seen[:3] == pytest.approx([1e-3, 0.75e-3, 0.5e-3]) and seen[3:6] == pytest.approx([1e-3] * 3)
+    assert seen[6:] == pytest.approx([0.5e-3, 1e-3, 1e-3])  # the warm-up's ramp, every era
     with pytest.raises(ValueError, match="--era-lr-floor"):
         TrainConfig(era_lr_floor=0.0).validate()
+    with pytest.raises(ValueError, match="--era-lr-warmup"):
+        TrainConfig(era_lr_warmup=-1).validate()
 
 
 def test_the_weight_average_follows_its_recursion_worked_out_by_hand():
