@@ -336,7 +336,10 @@ class TrainConfig:
     # job's 10 for the final scores and figures (under 10 s in the quick start). None = no cap.
     minutes: float | None = 9.5
     # shapes per step; paper: 16. None (the default) = the toy category's choice,
-    # CATEGORY_SETTINGS: 8 for tables, 16 for the rest and for the paper's data
+    # CATEGORY_SETTINGS: 8 for tables, 16 for the rest and for the paper's data (8, with
+    # 2,000 steps an era, as the chair's and the lamp's bfloat16 main job in session 59: the
+    # chair's late eras no longer fit the cap, and a lamp seed fell by 0.035; EXPERIMENTS.md,
+    # "Half the batch for chairs and lamps, in bfloat16")
     batch_size: int | None = None
     # bfloat16 autocast for the training step's forward pass: matmuls and activations in
     # bfloat16; weights, Adam, the era-end IoU and every score in float32. Default: on for a
@@ -360,7 +363,9 @@ class TrainConfig:
     # estimates hold one gradient: some four times the steady step of a weight whose gradient
     # is mostly noise (an average over 1 / (1 - beta1) = 10 steps). The ramp takes that kick
     # off the parts the era did not revive (and slows the revived ones' first steps too).
-    # Screened in session 59 (EXPERIMENTS.md, "What was tried").
+    # Off: W = 100 as the bfloat16 main job (session 59) put lamp seed 0 in the arc-lamp
+    # minimum (0.758 against 0.849) and lifted table seeds 0-2 by 0.028, then lost 0.050 on
+    # three fresh table seeds (EXPERIMENTS.md, "A learning-rate warm-up at every era's start").
     era_lr_warmup: int = 0
     # Not in the paper or the release: with a decay d > 0, an era ends on the exponential
     # moving average of its weights (trainer.WeightAverage: a <- d a + (1 - d) w after every
