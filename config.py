@@ -364,8 +364,8 @@ class TrainConfig:
     # is mostly noise (an average over 1 / (1 - beta1) = 10 steps). The ramp takes that kick
     # off the parts the era did not revive (and slows the revived ones' first steps too).
     # Off: W = 100 as the bfloat16 main job (session 59) put lamp seed 0 in the arc-lamp
-    # minimum (0.758 against 0.849) and lifted table seeds 0-2 by 0.028, then lost 0.050 on
-    # three fresh table seeds (EXPERIMENTS.md, "A learning-rate warm-up at every era's start").
+    # minimum (0.758 against 0.849) and lifted table seeds 0-2 by 0.028, then lost 0.025 on
+    # six fresh table seeds (EXPERIMENTS.md, "A learning-rate warm-up at every era's start").
     era_lr_warmup: int = 0
     # Not in the paper or the release: with a decay d > 0, an era ends on the exponential
     # moving average of its weights (trainer.WeightAverage: a <- d a + (1 - d) w after every

@@ -148,7 +148,7 @@ def test_the_era_schedule_sets_the_optimizer_lr_and_a_floor_of_1_keeps_it_consta
     tiny_trainer(tmp_path / "b", tiny_data, iters_per_era=3).run_era()
     tiny_trainer(tmp_path / "c", tiny_data, iters_per_era=3, era_lr_warmup=2).run_era()
     assert seen[:3] == pytest.approx([1e-3, 0.75e-3, 0.5e-3]) and seen[3:6] == pytest.approx([1e-3] * 3)
-    assert seen[6:] == pytest.approx([0.5e-3, 1e-3, 1e-3])  # the warm-up's ramp, every era
+    assert seen[6:] == pytest.approx([0.5e-3, 1e-3, 1e-3])  # the ramp over the era's first W = 2 steps
     with pytest.raises(ValueError, match="--era-lr-floor"):
         TrainConfig(era_lr_floor=0.0).validate()
     with pytest.raises(ValueError, match="--era-lr-warmup"):
