@@ -226,6 +226,15 @@ class Branches(nn.Module):
         if self.template_latent is not None:  # see TEMPLATE_LATENT_INIT
             self.template_latent[i].fill_(TEMPLATE_LATENT_INIT)
 
+    def branch_entries(self, i: int) -> list[tuple[nn.Parameter, int]]:
+        """(weight, index) for every weight that reset_branch(i) re-draws: slice [i] of each
+        per-branch tensor (for TrainConfig.keep_adam, which restarts their moments)."""
+        tensors = [*self.deformer.weights, *self.deformer.biases, self.deformer_latent,
+                   *self.template.weights, *self.template.biases]
+        if self.template_latent is not None:
+            tensors.append(self.template_latent)
+        return [(w, i) for w in tensors]
+
     def deform(self, p_local: torch.Tensor, latent: torch.Tensor) -> torch.Tensor:
         """dp_i^local = D_i(p_i^local, Z_i): p_local (N, B, P, 3), latent (B, N, Z) -> (N, B, P, 3)."""
         N, B, P, _ = p_local.shape
@@ -308,6 +317,10 @@ class DAENet(nn.Module):
             raise IndexError(f"branch {i} does not exist (N = {self.n_branches})")
         self.branches.reset_branch(i)
         self.encoder.reset_branch_rows(i)
+
+    def branch_entries(self, i: int) -> list[tuple[nn.Parameter, object]]:
+        """(weight, index) for every weight entry that revive(i) re-draws."""
+        return self.branches.branch_entries(i) + self.encoder.branch_rows(i)
 
     @torch.no_grad()
     def query_templates(self, points: torch.Tensor, latent: torch.Tensor | None = None) -> torch.Tensor:

@@ -132,12 +132,20 @@ class Encoder(nn.Module):
         NOTE(official code): the release zeroes only some bias entries and draws the rest
         from N(0, 0.1); we zero all of them so every revived part starts at the identity.
         """
-        for head, width in ((self.existence_head, 1), (self.pose_head, Z_DIM + AFFINE_ENTRIES)):
-            rows = slice(i * width, (i + 1) * width)
+        for head, rows in self._row_blocks(i):
             bound = 1.0 / math.sqrt(head.in_features)  # nn.Linear's default uniform bound
             head.weight[rows].uniform_(-bound, bound)
             head.bias[rows].zero_()
         self.existence_temperature[i] = RELEASE_EXISTENCE_TEMPERATURE  # see RELEASE_EXISTENCE_TEMPERATURE
+
+    def _row_blocks(self, i: int) -> list[tuple[nn.Linear, slice]]:
+        """Branch i's rows of each head: P_i's one row, then Z_i's and A_i's 16."""
+        return [(head, slice(i * width, (i + 1) * width))
+                for head, width in ((self.existence_head, 1), (self.pose_head, Z_DIM + AFFINE_ENTRIES))]
+
+    def branch_rows(self, i: int) -> list[tuple[nn.Parameter, slice]]:
+        """(weight, rows) for the last layer's rows that reset_branch_rows(i) re-draws."""
+        return [(w, rows) for head, rows in self._row_blocks(i) for w in (head.weight, head.bias)]
 
 
 def identity_affine(device=None, dtype=None) -> torch.Tensor:

@@ -288,6 +288,23 @@ def test_revive_changes_exactly_branch_i():
     assert changed_somewhere == len([k for k, v in before.items() if k.startswith("branches.") and v.dim()]) + 4
 
 
+@pytest.mark.parametrize("template_latent", [False, True])
+def test_branch_entries_name_exactly_the_weights_revive_redraws(template_latent):
+    # TrainConfig.keep_adam restarts the Adam moments of these entries: they must be the
+    # ones revive(i) re-draws, no more and no fewer
+    model = DAENet(n_branches=4, resolution=16, encoder_width=2, hidden=H, template_latent=template_latent)
+    with torch.no_grad():
+        for w in model.parameters():
+            w.fill_(7.0)  # no draw or zero of revive gives 7
+    i = 1
+    named = {id(w): torch.zeros_like(w, dtype=torch.bool) for w in model.parameters()}
+    for w, index in model.branch_entries(i):
+        named[id(w)][index] = True
+    model.revive(i)
+    for name, w in model.named_parameters():
+        assert torch.equal(w != 7.0, named[id(w)]), name
+
+
 def test_gradients_reach_every_parameter():
     torch.manual_seed(0)
     model = DAENet(n_branches=N, resolution=16, encoder_width=2, hidden=H)
