@@ -367,6 +367,14 @@ class TrainConfig:
     # minimum (0.758 against 0.849) and lifted table seeds 0-2 by 0.028, then lost 0.025 on
     # six fresh table seeds (EXPERIMENTS.md, "A learning-rate warm-up at every era's start").
     era_lr_warmup: int = 0
+    # Not in the paper or the release: one Adam for the whole run instead of a fresh one per
+    # era (OFFICIAL_NOTES.md). The weights an era does not revive keep their moment
+    # estimates, so the era starts without the fresh Adam's kick (see era_lr_warmup) and
+    # with steps scaled by what their gradients were; the revived weights' moments restart
+    # at the era's first gradient g (m = g, v = g^2: a fresh Adam's bias-corrected
+    # estimates after one step; trainer.restart_moments). A kept era's moments are kept with
+    # its weights, a revert restores both, and the checkpoint holds them for --resume.
+    keep_adam: bool = False
     # Not in the paper or the release: with a decay d > 0, an era ends on the exponential
     # moving average of its weights (trainer.WeightAverage: a <- d a + (1 - d) w after every
     # step) instead of on its last step's weights; keep-or-revert judges that average and the

@@ -25,6 +25,7 @@ resumed run ends with the same weights, bit for bit on the CPU, as an uninterrup
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import os
 import shlex
@@ -163,6 +164,24 @@ def new_optimizer(model: DAENet, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
 
 
+@torch.no_grad()
+def restart_moments(optimizer: torch.optim.Adam, entries) -> None:
+    """Restart Adam's moment estimates of the weight entries `entries` ((weight, index)
+    pairs, DAENet.branch_entries) at their current gradient g: m = g, v = g^2, which the
+    next step's update leaves as they are (beta m + (1 - beta) g = g). A fresh Adam's
+    bias-corrected estimates after its first step are the same g and g^2, so a revived
+    branch under TrainConfig.keep_adam starts as under a fresh Adam while the other weights
+    keep their moments. Entries that Adam holds no moments for yet (its first step) are left
+    alone: its own first step starts them."""
+    for weight, index in entries:
+        state = optimizer.state.get(weight)
+        if not state:
+            continue
+        g = weight.grad[index]
+        state["exp_avg"][index] = g
+        state["exp_avg_sq"][index] = g * g
+
+
 def era_learning_rate(step_in_era: int, era_length: int, lr: float, floor: float,
                       warmup: int = 0) -> float:
     """The learning rate of step k (0-based) of an era of M steps, on a half cosine from lr
@@ -254,6 +273,9 @@ class Trainer:
         self.kept_iou: float | None = None
         self.existence_rate = torch.zeros(cfg.branches)
         self.kept_state = None
+        # TrainConfig.keep_adam: the run's one Adam, and the moments of the last kept era
+        self.optimizer: torch.optim.Adam | None = None
+        self.kept_optimizer_state: dict | None = None
         self.stop_requested = False  # set by Ctrl-C (stop_on_ctrl_c): stop before the next step
 
     @property
@@ -271,6 +293,10 @@ class Trainer:
                 "existence_rate": self.existence_rate, "history": self.history,
                 # in a grace era's checkpoint: the judged era's own weights, which train on
                 "grace_model": self.model.state_dict() if self.on_grace else None,
+                # TrainConfig.keep_adam: the kept era's moments (and a grace era's own)
+                "optimizer": self.kept_optimizer_state,
+                "grace_optimizer": self.optimizer.state_dict()
+                if self.on_grace and self.optimizer is not None else None,
                 "rng_torch": torch.get_rng_state(), "rng_batches": self.gen.get_state(),
                 # revive draws on the model's device: on a GPU from the CUDA generator
                 "rng_cuda": torch.cuda.get_rng_state_all() if on_gpu else None}
@@ -286,8 +312,13 @@ class Trainer:
         self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"].cpu()
         self.kept_iou_resolution = ckpt.get("kept_iou_resolution", self.cfg.sample_resolution)
         self.history = ckpt["history"]
+        if self.cfg.keep_adam:  # None from a run without it: the next era starts a new Adam
+            self.kept_optimizer_state = ckpt.get("optimizer")
+            self.optimizer = self.kept_adam()
         if self.on_grace:  # continue the grace era from the judged era's own weights
             self.model.load_state_dict(ckpt["grace_model"])
+            if self.cfg.keep_adam and ckpt.get("grace_optimizer") is not None:
+                self.optimizer = self.kept_adam(ckpt["grace_optimizer"])
         # RNG states must be CPU byte tensors, whatever map_location did to them
         torch.set_rng_state(ckpt["rng_torch"].cpu())
         self.gen.set_state(ckpt["rng_batches"].cpu())
@@ -319,7 +350,7 @@ class Trainer:
         t0 = time.time()
         tensors, resolution = self.era_tensors()  # before any revive: it may score the kept weights
         revived, dead = self.start_era()
-        losses = self.train_steps(tensors, resolution)
+        losses = self.train_steps(tensors, resolution, revived)
         iou, rate, decision = self.end_era(tensors)
         record = {"era": self.era, "step": self.step, "losses": losses, "iou": iou,
                   "kept_iou": self.kept_iou, "decision": decision,
@@ -359,11 +390,33 @@ class Trainer:
             self.ages[i] = 0
         return revived, dead
 
-    def train_steps(self, tensors: tuple, resolution: int) -> dict[str, float]:
+    def era_optimizer(self) -> torch.optim.Adam:
+        """A fresh Adam per era (the release), or with TrainConfig.keep_adam the run's one."""
+        if not self.cfg.keep_adam:
+            return new_optimizer(self.model, self.cfg.lr)
+        if self.optimizer is None:
+            self.optimizer = new_optimizer(self.model, self.cfg.lr)
+        return self.optimizer
+
+    def kept_adam(self, state: dict | None = None) -> torch.optim.Adam | None:
+        """keep_adam's Adam with the kept era's moments (or `state`'s); None if there are none
+        (the next era then starts a new one). Loads a copy: Adam updates its moments in place,
+        and the kept ones must survive for the next revert."""
+        state = self.kept_optimizer_state if state is None else state
+        if state is None:
+            return None
+        optimizer = new_optimizer(self.model, self.cfg.lr)
+        optimizer.load_state_dict(copy.deepcopy(state))
+        for group in optimizer.param_groups:  # the saved lr is the old run's; a resumed
+            group["lr"] = self.cfg.lr  # run with a new --lr trains at the new one
+        return optimizer
+
+    def train_steps(self, tensors: tuple, resolution: int, revived=()) -> dict[str, float]:
         """The era's M steps: Adam on Eq. 6 over random mini-batches. Returns the era's mean of
-        the loss and of each of its terms."""
+        the loss and of each of its terms. `revived`: the branches that start_era revived."""
         cfg, model = self.cfg, self.model
-        optimizer = new_optimizer(model, cfg.lr)  # a fresh Adam per era (release)
+        optimizer = self.era_optimizer()
+        restart = [e for i in revived for e in model.branch_entries(i)] if cfg.keep_adam else []
         sums: dict[str, float] = {}  # per term of Eq. 6 (and the affine term when A_i exists)
         average = WeightAverage(model, cfg.weight_average) if cfg.weight_average else None
         for k in range(cfg.iters_per_era):
@@ -385,6 +438,8 @@ class Trainer:
                 for group in optimizer.param_groups:
                     group["lr"] = era_learning_rate(k, cfg.iters_per_era, cfg.lr, cfg.era_lr_floor,
                                                     cfg.era_lr_warmup)
+            if k == 0 and restart:  # their old moments belong to the weights revive replaced
+                restart_moments(optimizer, restart)
             optimizer.step()
             if average is not None:
                 average.update()
@@ -415,8 +470,12 @@ class Trainer:
             self.kept_iou, self.existence_rate = iou, rate
             self.kept_state = {k: v.clone() for k, v in model.state_dict().items()}
             self.kept_ages = list(self.ages)
+            if self.optimizer is not None:  # keep_adam: its moments are kept with the weights
+                self.kept_optimizer_state = copy.deepcopy(self.optimizer.state_dict())
         elif decision == "revert":  # load the weights of the last kept era (ages are not rolled
             model.load_state_dict(self.kept_state)  # back, as the release), undoing a grace era too
+            if self.optimizer is not None:  # keep_adam: and their moments
+                self.optimizer = self.kept_adam()
             if cfg.revert_ages:  # ... unless they are: the revived branches' old weights are back
                 self.ages = list(self.kept_ages)
         # "grace": these weights train on in the next era, which is judged instead

@@ -296,7 +296,8 @@ def without_times(history):
 
 @pytest.mark.parametrize("kw", [dict(fine_from_era=0),
                                 dict(fine_from_era=2),  # resumed after the first era on the 32^3 points
-                                dict(weight_average=0.9)])  # eras that end on their average weights
+                                dict(weight_average=0.9),  # eras that end on their average weights
+                                dict(keep_adam=True)])  # one Adam: its moments in the checkpoint
 def test_resumed_run_ends_bit_identical_to_an_uninterrupted_one(tmp_path, data, kw):
     straight = fit(tmp_path / "straight", data, eras=4, iters_per_era=3, **kw)
     fit(tmp_path / "resumed", data, eras=2, iters_per_era=3, **kw)
@@ -339,6 +340,22 @@ def test_a_run_resumed_in_its_grace_era_ends_bit_identical(tmp_path, data, monke
     assert [r["decision"] for r in straight.history] == ["keep", "grace", "keep", "revert"]
     scripted_keep_rule(monkeypatch, [True, False])
     stopped_after(tmp_path / "resumed", data, 2, **kw)  # its checkpoint: in the grace era
+    scripted_keep_rule(monkeypatch, [True, False])
+    resumed = Trainer(TrainConfig(**{**TINY, **kw}, out=str(tmp_path / "resumed")), *data)
+    resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))
+    assert resumed.on_grace
+    resumed.fit()
+    assert_same_weights(straight.model.state_dict(), resumed.model.state_dict())
+    assert without_times(straight.history) == without_times(resumed.history)
+
+
+def test_a_run_resumed_in_its_grace_era_with_keep_adam_ends_bit_identical(tmp_path, data, monkeypatch):
+    # the grace era trains on with the judged era's moments, which its checkpoint must hold
+    kw = dict(eras=4, iters_per_era=3, revive_grace=True, keep_adam=True)
+    scripted_keep_rule(monkeypatch, [True, False, True, False])  # keep, grace, keep, revert
+    straight = fit(tmp_path / "straight", data, **kw)
+    scripted_keep_rule(monkeypatch, [True, False])
+    stopped_after(tmp_path / "resumed", data, 2, **kw)
     scripted_keep_rule(monkeypatch, [True, False])
     resumed = Trainer(TrainConfig(**{**TINY, **kw}, out=str(tmp_path / "resumed")), *data)
     resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))

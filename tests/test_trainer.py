@@ -128,6 +128,62 @@ def test_era_learning_rate_falls_on_a_half_cosine_to_the_floor():
     assert all(lr(k, 5, 1e-3, 1.0) == pytest.approx(1e-3) for k in range(5))  # floor 1: constant
 
 
+def test_restart_moments_sets_m_to_g_and_v_to_g_squared_which_the_next_step_keeps():
+    w = torch.nn.Parameter(torch.zeros(2, 3))
+    optimizer = trainer.new_optimizer(torch.nn.ParameterList([w]), 1e-3)
+    trainer.restart_moments(optimizer, [(w, 1)])  # no moments yet: nothing to restart
+    assert optimizer.state.get(w) is None or not optimizer.state[w]
+    w.grad = torch.tensor([[1.0, 2.0, 3.0], [4.0, -2.0, 0.5]])
+    optimizer.step()  # m = 0.1 g, v = 0.001 g^2
+    w.grad = torch.tensor([[1.0, 1.0, 1.0], [2.0, -1.0, 4.0]])
+    trainer.restart_moments(optimizer, [(w, 1)])
+    m, v = optimizer.state[w]["exp_avg"], optimizer.state[w]["exp_avg_sq"]
+    assert torch.equal(m[1], torch.tensor([2.0, -1.0, 4.0]))
+    assert torch.equal(v[1], torch.tensor([4.0, 1.0, 16.0]))
+    assert torch.allclose(m[0], torch.tensor([0.1, 0.2, 0.3]))  # row 0 keeps its moments
+    optimizer.step()  # beta m + (1 - beta) g = g when m = g
+    assert torch.allclose(m[1], torch.tensor([2.0, -1.0, 4.0]))
+    assert torch.allclose(v[1], torch.tensor([4.0, 1.0, 16.0]))
+    assert torch.allclose(m[0], torch.tensor([0.19, 0.28, 0.37]))  # 0.9 * 0.1 g_1 + 0.1 g_2
+
+
+def test_keep_adam_keeps_one_adam_and_restarts_only_the_revived_branches_moments(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data, keep_adam=True, iters_per_era=1, eras=2, dead_threshold=0.0)
+    t.run_era()  # era 1: a new Adam, one step
+    optimizer = t.optimizer
+    t.run_era()  # era 2: revives the oldest only (none is dead below 0), one step, the same Adam
+    assert t.optimizer is optimizer
+    revived = t.history[1]["revived"]
+    assert revived and len(revived) < t.cfg.branches
+    assert all(int(s["step"]) == 2 for s in optimizer.state.values())
+    restarted = {i: t.model.branch_entries(i) for i in range(t.cfg.branches)}
+    for i, entries in restarted.items():
+        for w, index in entries:
+            m, v = optimizer.state[w]["exp_avg"][index], optimizer.state[w]["exp_avg_sq"][index]
+            if i in revived:  # m = g, v = g^2 after the restart and the step
+                assert torch.allclose(m * m, v, rtol=1e-5, atol=1e-20)
+            elif m.abs().max() > 0:  # two gradients in the moments: m^2 != v
+                assert not torch.allclose(m * m, v, rtol=1e-3, atol=1e-20)
+
+
+def test_keep_adam_restores_the_kept_eras_moments_on_every_revert(tmp_path, tiny_data):
+    t = tiny_trainer(tmp_path, tiny_data, keep_adam=True, eras=4)
+    t.run_era()
+    kept = t.optimizer.state_dict()
+    kept = {k: {n: x.clone() for n, x in s.items()} for k, s in kept["state"].items()}
+    t.kept_iou = 1.0  # no era can beat a perfect reconstruction
+    for era in (1, 2):  # reverted twice: the second revert must find the moments untouched
+        t.run_era()
+        assert t.history[era]["decision"] == "revert"
+        state = t.optimizer.state_dict()["state"]
+        for k, s in kept.items():
+            for n, x in s.items():
+                assert torch.equal(state[k][n], x), (era, k, n)
+    fresh = tiny_trainer(tmp_path / "fresh", tiny_data, eras=4)
+    fresh.run_era()
+    assert fresh.optimizer is None  # without keep_adam: a fresh Adam per era, none kept
+
+
 def test_era_learning_rate_ramps_up_over_the_warmup_steps():
     lr = trainer.era_learning_rate
     # W = 4, constant lr 1: (k + 1) / 4 for k = 0..3, then 1
