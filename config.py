@@ -374,6 +374,9 @@ class TrainConfig:
     # at the era's first gradient g (m = g, v = g^2: a fresh Adam's bias-corrected
     # estimates after one step; trainer.restart_moments). A kept era's moments are kept with
     # its weights, a revert restores both, and the checkpoint holds them for --resume.
+    # Screened in float32 on one thread (session 61): lamp seeds 0-2 +0.021 (seed 0 out of
+    # the arc-lamp minimum), but fresh lamp seeds 3-5 -0.015 and chair seeds 0-2 -0.002, so
+    # off (EXPERIMENTS.md, "One Adam for the whole run").
     keep_adam: bool = False
     # Not in the paper or the release: with a decay d > 0, an era ends on the exponential
     # moving average of its weights (trainer.WeightAverage: a <- d a + (1 - d) w after every
