@@ -333,29 +333,16 @@ def stopped_after(out, data, era: int, **kw) -> Trainer:
     return t
 
 
-def test_a_run_resumed_in_its_grace_era_ends_bit_identical(tmp_path, data, monkeypatch):
-    kw = dict(eras=4, iters_per_era=3, revive_grace=True)
+# with keep_adam the grace era trains on with the judged era's moments, which its checkpoint
+# must hold
+@pytest.mark.parametrize("keep_adam", [False, True])
+def test_a_run_resumed_in_its_grace_era_ends_bit_identical(tmp_path, data, monkeypatch, keep_adam):
+    kw = dict(eras=4, iters_per_era=3, revive_grace=True, keep_adam=keep_adam)
     scripted_keep_rule(monkeypatch, [True, False, True, False])  # keep, grace, keep, revert
     straight = fit(tmp_path / "straight", data, **kw)
     assert [r["decision"] for r in straight.history] == ["keep", "grace", "keep", "revert"]
     scripted_keep_rule(monkeypatch, [True, False])
     stopped_after(tmp_path / "resumed", data, 2, **kw)  # its checkpoint: in the grace era
-    scripted_keep_rule(monkeypatch, [True, False])
-    resumed = Trainer(TrainConfig(**{**TINY, **kw}, out=str(tmp_path / "resumed")), *data)
-    resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))
-    assert resumed.on_grace
-    resumed.fit()
-    assert_same_weights(straight.model.state_dict(), resumed.model.state_dict())
-    assert without_times(straight.history) == without_times(resumed.history)
-
-
-def test_a_run_resumed_in_its_grace_era_with_keep_adam_ends_bit_identical(tmp_path, data, monkeypatch):
-    # the grace era trains on with the judged era's moments, which its checkpoint must hold
-    kw = dict(eras=4, iters_per_era=3, revive_grace=True, keep_adam=True)
-    scripted_keep_rule(monkeypatch, [True, False, True, False])  # keep, grace, keep, revert
-    straight = fit(tmp_path / "straight", data, **kw)
-    scripted_keep_rule(monkeypatch, [True, False])
-    stopped_after(tmp_path / "resumed", data, 2, **kw)
     scripted_keep_rule(monkeypatch, [True, False])
     resumed = Trainer(TrainConfig(**{**TINY, **kw}, out=str(tmp_path / "resumed")), *data)
     resumed.resume(str(tmp_path / "resumed" / "checkpoint.pt"))
