@@ -312,13 +312,11 @@ class Trainer:
         self.kept_iou, self.existence_rate = ckpt["kept_iou"], ckpt["existence_rate"].cpu()
         self.kept_iou_resolution = ckpt.get("kept_iou_resolution", self.cfg.sample_resolution)
         self.history = ckpt["history"]
-        if self.cfg.keep_adam:  # None from a run without it: the next era starts a new Adam
-            self.kept_optimizer_state = ckpt.get("optimizer")
-            self.optimizer = self.kept_adam()
         if self.on_grace:  # continue the grace era from the judged era's own weights
             self.model.load_state_dict(ckpt["grace_model"])
-            if self.cfg.keep_adam and ckpt.get("grace_optimizer") is not None:
-                self.optimizer = self.kept_adam(ckpt["grace_optimizer"])
+        if self.cfg.keep_adam:  # None from a run without it: the next era starts a new Adam
+            self.kept_optimizer_state = ckpt.get("optimizer")  # a grace era: its own moments
+            self.optimizer = self.kept_adam(ckpt.get("grace_optimizer") if self.on_grace else None)
         # RNG states must be CPU byte tensors, whatever map_location did to them
         torch.set_rng_state(ckpt["rng_torch"].cpu())
         self.gen.set_state(ckpt["rng_batches"].cpu())
