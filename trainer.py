@@ -170,8 +170,8 @@ def restart_moments(optimizer: torch.optim.Adam, entries) -> None:
     pairs, DAENet.branch_entries) at their current gradient g: m = g, v = g^2, which the
     next step's update leaves as they are (beta m + (1 - beta) g = g). A fresh Adam's
     bias-corrected estimates after its first step are the same g and g^2, so a revived
-    branch under TrainConfig.keep_adam starts as under a fresh Adam while the other weights
-    keep their moments. Entries that Adam holds no moments for yet (its first step) are left
+    branch's first step under TrainConfig.keep_adam is a fresh Adam's (later ones weigh g
+    more than a fresh Adam would) while the other weights keep their moments. Entries that Adam holds no moments for yet (its first step) are left
     alone: its own first step starts them."""
     for weight, index in entries:
         state = optimizer.state.get(weight)
